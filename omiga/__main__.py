@@ -1,0 +1,5 @@
+import sys
+
+from omiga.cli.main import main
+
+sys.exit(main())

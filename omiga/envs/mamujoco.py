@@ -1,0 +1,149 @@
+"""Multi-agent MuJoCo (gymnasium-robotics MaMuJoCo v1) as a vectorised, auto-resetting environment.
+
+Each copy is a real ``mamujoco_v1.parallel_env``. For speed the adapter steps the wrapped
+single-agent MuJoCo environment directly (the multi-agent wrapper only routes actions and builds
+observations) and counts the episode limit itself. Local observations are read from the state with
+MaMuJoCo's own observation factorisation when that reproduces the wrapper's observations exactly
+(checked on a short random rollout when the environment is made), and built by the wrapper otherwise.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+
+from omiga.envs.base import EnvSpec, StepResult
+from omiga.errors import OmigaInputError
+
+SCENARIOS = ("Ant", "HalfCheetah", "Hopper", "Humanoid", "HumanoidStandup", "Reacher", "Swimmer", "Pusher",
+             "Walker2d", "InvertedPendulum", "InvertedDoublePendulum", "ManySegmentSwimmer", "ManySegmentAnt",
+             "CoupledHalfCheetah")
+
+
+def make_parallel_env(scenario: str, agent_conf: str, agent_obsk: int | None = 1, episode_limit: int = 1000):
+    """The official MaMuJoCo v1 PettingZoo parallel environment, with clear errors for bad names."""
+    if scenario not in SCENARIOS:
+        raise OmigaInputError("scenario", f"unknown MaMuJoCo scenario '{scenario}' (known: {', '.join(SCENARIOS)})")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        from gymnasium_robotics import mamujoco_v1
+
+        try:
+            return mamujoco_v1.parallel_env(scenario, agent_conf, agent_obsk=agent_obsk, max_episode_steps=episode_limit)
+        except Exception as error:  # gymnasium-robotics raises bare Exceptions for unknown layouts
+            raise OmigaInputError("agent_conf", f"MaMuJoCo cannot build {scenario} with agent_conf '{agent_conf}' ({error})") from None
+
+
+class _Copy:
+    """One environment copy with precomputed action routing and observation indexing."""
+
+    def __init__(self, scenario: str, agent_conf: str, agent_obsk: int | None, episode_limit: int):
+        self.wrapper = make_parallel_env(scenario, agent_conf, agent_obsk, episode_limit)
+        self.raw = self.wrapper.single_agent_env.unwrapped
+        agents = self.wrapper.possible_agents
+        self.obs_sizes = tuple(int(self.wrapper.observation_space(a).shape[0]) for a in agents)
+        self.action_sizes = tuple(int(self.wrapper.action_space(a).shape[0]) for a in agents)
+        self.action_index = [np.array([part.act_ids for part in partition], dtype=np.int64).reshape(-1)
+                             for partition in self.wrapper.agent_action_partitions]
+        space = self.raw.action_space
+        self.action_low, self.action_high = space.low.astype(np.float64), space.high.astype(np.float64)
+        self.global_action_dim = int(space.shape[0])
+        factorisation = self.wrapper.observation_factorization
+        self.obs_index = None if factorisation is None else [np.asarray(factorisation[a], dtype=np.int64) for a in agents]
+        self.episode_limit = episode_limit
+        self.t = 0
+
+    def global_action(self, actions: np.ndarray) -> np.ndarray:
+        out = np.zeros(self.global_action_dim)
+        for agent, index in enumerate(self.action_index):
+            out[index] = actions[agent, : index.size]
+        return np.clip(out, self.action_low, self.action_high)
+
+    def local_obs(self, state: np.ndarray, out: np.ndarray) -> None:
+        if self.obs_index is not None:
+            for agent, index in enumerate(self.obs_index):
+                out[agent, : index.size] = state[index]
+        else:
+            for agent in range(len(self.obs_sizes)):
+                out[agent, : self.obs_sizes[agent]] = self.wrapper._get_obs_agent(agent)
+
+    def check_obs_index(self, rng: np.random.Generator) -> None:
+        """Use the state-indexing fast path only where it reproduces the wrapper's own observations."""
+        if self.obs_index is None:
+            return
+        self.wrapper.reset(seed=0)
+        for _ in range(20):
+            actions = {a: rng.uniform(-1, 1, self.wrapper.action_space(a).shape) for a in self.wrapper.possible_agents}
+            observed, *_ = self.wrapper.step(actions)
+            state = self.wrapper.state()
+            if not all(np.array_equal(state[idx], observed[a]) for idx, a in zip(self.obs_index, observed)):
+                self.obs_index = None
+                return
+
+
+class MaMuJoCoVecEnv:
+    """E auto-resetting copies of a MaMuJoCo task (see :class:`omiga.envs.base.VecEnv`)."""
+
+    def __init__(self, scenario: str, agent_conf: str, num_envs: int = 1, agent_obsk: int | None = 1,
+                 episode_limit: int = 1000):
+        if num_envs < 1:
+            raise OmigaInputError("num_envs", f"must be >= 1, got {num_envs}")
+        self.copies = [_Copy(scenario, agent_conf, agent_obsk, episode_limit) for _ in range(num_envs)]
+        first = self.copies[0]
+        first.check_obs_index(np.random.default_rng(0))
+        for other in self.copies[1:]:
+            other.obs_index = first.obs_index
+        self.num_envs = num_envs
+        self.spec = EnvSpec(env="mamujoco", scenario=scenario, agent_conf=agent_conf, num_agents=len(first.obs_sizes),
+                            obs_sizes=first.obs_sizes, state_dim=int(first.raw.observation_space.shape[0]),
+                            action_sizes=first.action_sizes, discrete=False, episode_limit=episode_limit,
+                            agent_obsk=agent_obsk)
+        shape = (num_envs, self.spec.num_agents, self.spec.obs_dim)
+        self._obs = np.zeros(shape, np.float32)
+        self._state = np.zeros((num_envs, self.spec.state_dim), np.float32)
+
+    def reset(self, seed: int) -> tuple[np.ndarray, np.ndarray, None]:
+        for e, copy in enumerate(self.copies):
+            state, _ = copy.raw.reset(seed=seed + e)
+            copy.t = 0
+            self._state[e] = state
+            copy.local_obs(state, self._obs[e])
+        return self._obs.copy(), self._state.copy(), None
+
+    def step(self, actions: np.ndarray) -> StepResult:
+        actions = np.asarray(actions, dtype=np.float64)
+        E = self.num_envs
+        reward = np.zeros(E, np.float32)
+        terminal = np.zeros(E, bool)
+        truncated = np.zeros(E, bool)
+        final_obs = np.empty_like(self._obs)
+        final_state = np.empty_like(self._state)
+        for e, copy in enumerate(self.copies):
+            state, r, term, _, _ = copy.raw.step(copy.global_action(actions[e]))
+            copy.t += 1
+            reward[e], terminal[e] = r, term
+            truncated[e] = (not term) and copy.t >= copy.episode_limit
+            final_state[e] = state
+            copy.local_obs(state, final_obs[e])
+            if term or truncated[e]:
+                state, _ = copy.raw.reset()
+                copy.t = 0
+                copy.local_obs(state, self._obs[e])
+            else:
+                self._obs[e] = final_obs[e]
+            self._state[e] = state
+        return StepResult(obs=self._obs.copy(), state=self._state.copy(), avail=None, reward=reward,
+                          terminal=terminal, truncated=truncated, final_obs=final_obs, final_state=final_state,
+                          final_avail=None, info={})
+
+    def close(self) -> None:
+        for copy in self.copies:
+            copy.wrapper.close()
+
+
+def mamujoco_spec(scenario: str, agent_conf: str, agent_obsk: int | None = 1, episode_limit: int = 1000) -> EnvSpec:
+    """The sizes of a MaMuJoCo task (builds one copy once)."""
+    env = MaMuJoCoVecEnv(scenario, agent_conf, 1, agent_obsk, episode_limit)
+    env.close()
+    return env.spec
