@@ -12,7 +12,8 @@ HDF5 dataset       shape / dtype    meaning
 ``avail``          [T, N, K] bool   optional available-action mask (discrete tasks)
 ``reward``         [T] f32          team reward
 ``terminal``       [T] bool         the transition reached a true terminal state: do not bootstrap
-``truncated``      [T] bool         the episode was cut here (time limit / end of data): bootstrap
+``truncated``      [T] bool         the episode was cut here (time limit / end of data): bootstrap;
+                                    an episode's last transition has exactly one of the two set
 ``episode_lengths`` [E] i64         transitions per episode; sums to T
 ``final_state``    [E, S] f32       state after the last transition of each episode
 ``final_obs``      [E, N, O] f32    observations after the last transition of each episode
@@ -23,8 +24,10 @@ HDF5 dataset       shape / dtype    meaning
 
 Root attributes hold the metadata as JSON (``metadata``), the ``format_version`` and a
 ``checksum`` (SHA-256 over every array's name, dtype, shape and bytes), so a changed or
-damaged file is detected on load. Next observations are never copied: the next row of
-transition t is row t + 1 inside its episode, and the episode's ``final_*`` row after its end.
+damaged file is detected on load. :func:`save_dataset` writes the dtypes above (casting wider
+floats and integers) and takes the checksum over what it writes. Next observations are never
+copied: the next row of transition t is row t + 1 inside its episode, and the episode's
+``final_*`` row after its end.
 """
 
 from __future__ import annotations
@@ -33,7 +36,7 @@ import dataclasses
 import hashlib
 import json
 import os
-import tempfile
+import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -138,31 +141,40 @@ class MultiAgentDataset:
 
     # ------------------------------------------------------------- validation
     def validate(self, where: str = "dataset") -> None:
-        """Check shapes, dtypes, episode bookkeeping and finiteness; raise OmigaInputError on the first problem."""
+        """Check ranks, dtypes, shapes, episode bookkeeping and finiteness; raise OmigaInputError on the first problem.
+
+        Every episode must end with exactly one of ``terminal`` / ``truncated`` set, and neither may be set
+        inside an episode.
+        """
+        if self.final_avail is not None and self.avail is None:
+            raise OmigaInputError(where, "'final_avail' is present without 'avail'")
+        if self.avail is not None and self.final_avail is None:
+            raise OmigaInputError(where, "'avail' is present without 'final_avail'")
+        arrays = self.arrays()
+        for name, array in arrays.items():
+            ranks = _RANKS[name]
+            if getattr(array, "ndim", None) not in ranks:
+                raise OmigaInputError(where, f"'{name}' has shape {list(np.shape(array))}, expected {' or '.join(map(str, ranks))} dimensions")
+        for name, array in arrays.items():
+            kind = _kind(name, self.discrete)
+            if array.dtype.kind not in _KIND_CODES[kind]:
+                raise OmigaInputError(where, f"'{name}' has dtype {array.dtype}, expected {kind} values")
         T, E = self.num_transitions, self.num_episodes
-        if self.obs.ndim != 3 or self.obs.shape[0] != T:
-            raise OmigaInputError(where, f"'obs' has shape {list(self.obs.shape)}, expected [T={T}, N, O]")
         N, O = self.obs.shape[1], self.obs.shape[2]
-        S = self.state.shape[-1] if self.state.ndim == 2 else -1
+        S = self.state.shape[1]
         expected = {
-            "state": (T, S), "reward": (T,), "terminal": (T,), "truncated": (T,), "episode_lengths": (E,),
-            "final_state": (E, S), "final_obs": (E, N, O), "obs_sizes": (N,), "action_sizes": (N,),
+            "state": (T, S), "obs": (T, N, O), "reward": (T,), "terminal": (T,), "truncated": (T,),
+            "episode_lengths": (E,), "final_state": (E, S), "final_obs": (E, N, O), "obs_sizes": (N,),
+            "action_sizes": (N,),
         }
-        if self.discrete:
-            expected["actions"] = (T, N)
-        else:
-            expected["actions"] = (T, N, self.actions.shape[-1] if self.actions.ndim == 3 else -1)
+        expected["actions"] = (T, N) if self.discrete else (T, N, self.actions.shape[-1])
         if self.avail is not None:
             K = self.avail.shape[-1]
             expected["avail"] = (T, N, K)
             expected["final_avail"] = (E, N, K)
-        elif self.final_avail is not None:
-            raise OmigaInputError(where, "'final_avail' is present without 'avail'")
         for name, shape in expected.items():
             got = getattr(self, name)
-            if got is None:
-                raise OmigaInputError(where, f"'{name}' is missing")
-            if tuple(got.shape) != shape or -1 in shape:
+            if tuple(got.shape) != shape:
                 raise OmigaInputError(where, f"'{name}' has shape {list(got.shape)}, expected {list(shape)}")
         if T == 0 or E == 0:
             raise OmigaInputError(where, "dataset holds no transitions")
@@ -170,12 +182,9 @@ class MultiAgentDataset:
             raise OmigaInputError(where, f"'episode_lengths' sum to {int(self.episode_lengths.sum())} (all must be > 0), expected T={T}")
         if (self.obs_sizes > O).any() or (self.obs_sizes <= 0).any():
             raise OmigaInputError(where, f"'obs_sizes' {self.obs_sizes.tolist()} do not fit the padded observation size {O}")
-        for name, array in self.arrays().items():
-            if np.issubdtype(array.dtype, np.floating):
-                bad = ~np.isfinite(array)
-                if bad.any():
-                    first = np.unravel_index(int(np.argmax(bad.reshape(-1))), array.shape)
-                    raise OmigaInputError(where, f"'{name}' contains {int(bad.sum())} NaN/inf values (first at index {list(map(int, first))})")
+        self._validate_action_sizes(where)
+        for name, array in arrays.items():
+            check_finite(where, name, array)
         if self.discrete:
             if (self.actions < 0).any() or (self.actions >= self.action_sizes[None, :]).any():
                 raise OmigaInputError(where, "'actions' holds discrete actions outside [0, action_sizes)")
@@ -189,6 +198,60 @@ class MultiAgentDataset:
         inside[ends] = False
         if (self.terminal[inside]).any() or (self.truncated[inside]).any():
             raise OmigaInputError(where, "'terminal'/'truncated' set in the middle of an episode")
+        flags = self.terminal[ends].astype(np.int64) + self.truncated[ends].astype(np.int64)
+        if (flags != 1).any():
+            episode = int(np.argmax(flags != 1))
+            raise OmigaInputError(where, f"episode {episode} ends with {'both' if flags[episode] else 'neither of'} "
+                                         "'terminal' and 'truncated' set (exactly one is required)")
+
+    def _validate_action_sizes(self, where: str) -> None:
+        """``action_sizes`` must fit the padded action size (continuous) or the mask width (discrete)."""
+        sizes = self.action_sizes
+        if (sizes <= 0).any():
+            raise OmigaInputError(where, f"'action_sizes' {sizes.tolist()} must all be > 0")
+        if not self.discrete and (sizes > self.actions.shape[-1]).any():
+            raise OmigaInputError(where, f"'action_sizes' {sizes.tolist()} do not fit the padded action size {self.actions.shape[-1]}")
+        if self.discrete and self.avail is not None and int(sizes.max()) != self.avail.shape[-1]:
+            raise OmigaInputError(where, f"'avail' has {self.avail.shape[-1]} actions per agent, but the largest of 'action_sizes' is {int(sizes.max())}")
+
+
+_RANKS: dict[str, tuple[int, ...]] = {
+    "state": (2,), "obs": (3,), "actions": (3, 2), "avail": (3,), "reward": (1,), "terminal": (1,),
+    "truncated": (1,), "episode_lengths": (1,), "final_state": (2,), "final_obs": (3,), "final_avail": (3,),
+    "obs_sizes": (1,), "action_sizes": (1,),
+}
+_KIND_CODES = {"floating-point": "f", "integer": "iu", "boolean": "b"}
+_BOOL_ARRAYS = ("terminal", "truncated", "avail", "final_avail")
+_INT_ARRAYS = ("episode_lengths", "obs_sizes", "action_sizes")
+
+
+def _kind(name: str, discrete: bool) -> str:
+    """The value kind an array must hold: ``"floating-point"``, ``"integer"`` or ``"boolean"``."""
+    if name in _BOOL_ARRAYS:
+        return "boolean"
+    if name in _INT_ARRAYS or (name == "actions" and discrete):
+        return "integer"
+    return "floating-point"
+
+
+def _canonical_dtype(name: str, discrete: bool) -> np.dtype:
+    """The dtype an array is stored with (see the layout table)."""
+    kind = _kind(name, discrete)
+    if kind == "boolean":
+        return np.dtype(bool)
+    if kind == "integer":
+        return np.dtype(np.int32 if name == "actions" else np.int64)
+    return np.dtype(np.float32)
+
+
+def check_finite(where: str, name: str, array: np.ndarray) -> None:
+    """Raise OmigaInputError if a floating-point ``array`` holds NaN/inf (with their count and first index)."""
+    if not np.issubdtype(array.dtype, np.floating):
+        return
+    bad = ~np.isfinite(array)
+    if bad.any():
+        first = np.unravel_index(int(np.argmax(bad.reshape(-1))), array.shape)
+        raise OmigaInputError(where, f"'{name}' contains {int(bad.sum())} NaN/inf values (first at index {list(map(int, first))})")
 
 
 def content_checksum(arrays: dict[str, np.ndarray]) -> str:
@@ -202,26 +265,47 @@ def content_checksum(arrays: dict[str, np.ndarray]) -> str:
 
 
 def save_dataset(dataset: MultiAgentDataset, path: str | os.PathLike) -> str:
-    """Validate and write ``dataset`` to ``path`` atomically (temp file + rename). Returns the checksum."""
+    """Validate and write ``dataset`` to ``path`` atomically; returns the checksum.
+
+    Arrays are written with the layout's dtypes (e.g. float64 observations become float32), and the
+    checksum is taken over what is written. The file is built under a temporary name in the same
+    folder, flushed to disk and renamed over ``path``, so a failure at any point leaves an existing
+    file untouched and no temporary file behind.
+    """
     path = Path(path)
+    dataset = _with_canonical_dtypes(dataset)
     dataset.validate(str(path))
     checksum = dataset.checksum()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
     try:
-        with h5py.File(tmp, "w") as f:
+        with h5py.File(tmp, "x") as f:
             for name, array in dataset.arrays().items():
-                big = array.size > 4096
-                f.create_dataset(name, data=array, compression="lzf" if big else None, chunks=True if big else None)
+                # LZF shrinks flags and masks many times over; on float arrays it saves little and
+                # makes reading ~20x slower, so those are stored contiguous.
+                packed = array.dtype.kind != "f" and array.size > 4096
+                f.create_dataset(name, data=array, compression="lzf" if packed else None, chunks=True if packed else None)
             f.attrs["format_version"] = FORMAT_VERSION
             f.attrs["checksum"] = checksum
             f.attrs["metadata"] = json.dumps(dataclasses.asdict(dataset.metadata))
+        with open(tmp, "rb") as written:
+            os.fsync(written.fileno())
         os.replace(tmp, path)
     except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+        tmp.unlink(missing_ok=True)
         raise
     return checksum
+
+
+def _with_canonical_dtypes(dataset: MultiAgentDataset) -> MultiAgentDataset:
+    """A copy of ``dataset`` whose arrays have the stored dtypes (arrays of another value kind are kept, for validate to reject)."""
+    converted = {}
+    for name, array in dataset.arrays().items():
+        array = np.asarray(array)
+        target = _canonical_dtype(name, dataset.discrete)
+        same_kind = array.dtype.kind in _KIND_CODES[_kind(name, dataset.discrete)]
+        converted[name] = array.astype(target, copy=False) if same_kind else array
+    return dataclasses.replace(dataset, **converted)
 
 
 def load_dataset(path: str | os.PathLike, verify: bool = True) -> MultiAgentDataset:
@@ -229,6 +313,8 @@ def load_dataset(path: str | os.PathLike, verify: bool = True) -> MultiAgentData
     path = Path(path)
     if not path.exists():
         raise OmigaInputError(path, "no such file")
+    if path.is_dir():
+        raise OmigaInputError(path, "is a directory, not a dataset file")
     try:
         f = h5py.File(path, "r")
     except OSError:
@@ -236,18 +322,23 @@ def load_dataset(path: str | os.PathLike, verify: bool = True) -> MultiAgentData
     with f:
         if "format_version" not in f.attrs:
             raise OmigaInputError(path, "not an omiga dataset (no 'format_version' attribute; use `omiga datasets import` for the paper's files)")
-        version = int(f.attrs["format_version"])
+        try:
+            version = int(f.attrs["format_version"])
+        except (TypeError, ValueError):
+            raise OmigaInputError(path, "unreadable 'format_version' attribute") from None
         if version != FORMAT_VERSION:
             raise OmigaInputError(path, f"dataset format version {version} is not supported (expected {FORMAT_VERSION})")
         missing = [name for name in _REQUIRED if name not in f]
         if missing:
             raise OmigaInputError(path, f"missing dataset(s) {missing}")
+        if "metadata" not in f.attrs or "checksum" not in f.attrs:
+            raise OmigaInputError(path, "missing the 'metadata' or 'checksum' attribute")
         try:
-            arrays = {name: f[name][()] for name in (*_REQUIRED, *_OPTIONAL) if name in f}
+            arrays = {name: np.asarray(f[name][()]) for name in (*_REQUIRED, *_OPTIONAL) if name in f}
             meta = DatasetMetadata(**json.loads(f.attrs["metadata"]))
         except (OSError, KeyError, TypeError, ValueError) as error:
             raise OmigaInputError(path, f"unreadable content ({type(error).__name__}: corrupt or truncated file)") from None
-        stored_checksum = str(f.attrs.get("checksum", ""))
+        stored_checksum = str(f.attrs["checksum"])
     dataset = MultiAgentDataset(metadata=meta, **arrays)
     dataset.validate(str(path))
     if verify and dataset.checksum() != stored_checksum:
@@ -256,12 +347,24 @@ def load_dataset(path: str | os.PathLike, verify: bool = True) -> MultiAgentData
 
 
 def concatenate(datasets: list[MultiAgentDataset], metadata: DatasetMetadata) -> MultiAgentDataset:
-    """Join datasets episode-wise (e.g. medium + expert = medium-expert). Shapes must agree."""
+    """Join datasets episode-wise (e.g. medium + expert = medium-expert).
+
+    Agent, observation, state and action layouts, the presence of action masks and the stored
+    observation mode must agree.
+    """
+    if not datasets:
+        raise OmigaInputError("concatenate", "no datasets given")
     first = datasets[0]
-    for other in datasets[1:]:
+    for index, other in enumerate(datasets[1:], start=1):
         if other.obs.shape[1:] != first.obs.shape[1:] or other.state.shape[1:] != first.state.shape[1:] \
-                or other.actions.shape[1:] != first.actions.shape[1:]:
-            raise OmigaInputError("concatenate", "datasets have different agent, observation or action shapes")
+                or other.actions.shape[1:] != first.actions.shape[1:] \
+                or not np.array_equal(other.obs_sizes, first.obs_sizes) \
+                or not np.array_equal(other.action_sizes, first.action_sizes):
+            raise OmigaInputError("concatenate", f"dataset {index} has different agent, observation, state or action shapes than dataset 0")
+        if (other.avail is None) != (first.avail is None):
+            raise OmigaInputError("concatenate", f"dataset {index} {'lacks' if other.avail is None else 'has'} action masks, unlike dataset 0")
+        if other.metadata.obs_mode != first.metadata.obs_mode:
+            raise OmigaInputError("concatenate", f"dataset {index} stores '{other.metadata.obs_mode}' observations, dataset 0 '{first.metadata.obs_mode}'")
     joined = {name: np.concatenate([getattr(d, name) for d in datasets]) for name in first.arrays()
               if name not in ("obs_sizes", "action_sizes")}
     return MultiAgentDataset(obs_sizes=first.obs_sizes, action_sizes=first.action_sizes, metadata=metadata, **joined)

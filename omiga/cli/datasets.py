@@ -1,0 +1,138 @@
+"""``omiga datasets``: inspect dataset files and import the paper's own data releases.
+
+``omiga datasets info FILE`` prints what a dataset holds and its return distribution;
+``omiga datasets import --format mamujoco-hdf5|smac-torch SRC OUT`` converts the paper's files.
+The dataset factory's sub-commands (build / list / mix) join here once ``omiga.cli.datasets_factory`` exists.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from omiga.data.format import MultiAgentDataset, load_dataset, save_dataset
+from omiga.data.importers import FORMATS, import_mamujoco_hdf5, import_smac_torch
+from omiga.errors import OmigaInputError
+
+_BLOCKS = " ▏▎▍▌▋▊▉█"
+_FACTORY_MODULE = "omiga.cli.datasets_factory"
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add the ``datasets`` command and its sub-commands."""
+    parser = subparsers.add_parser("datasets", help="inspect, import and build offline datasets")
+    commands = parser.add_subparsers(dest="datasets_command", required=True)
+
+    info = commands.add_parser("info", help="summarise a dataset file")
+    info.add_argument("file", type=Path, help="an omiga dataset (.h5)")
+    info.add_argument("--bins", type=int, default=20, help="bins of the return histogram (default 20)")
+    info.set_defaults(func=run_info)
+
+    imp = commands.add_parser("import", help="convert the paper's MuJoCo HDF5 or SMAC torch files")
+    imp.add_argument("--format", required=True, choices=FORMATS, help="layout of SRC")
+    imp.add_argument("src", type=Path, help="the paper's file (a directory of episode files for smac-torch)")
+    imp.add_argument("out", type=Path, help="omiga dataset file to write")
+    imp.add_argument("--scenario", help="task, e.g. Hopper or 5m_vs_6m (MuJoCo: default from the file name)")
+    imp.add_argument("--agent-conf", help="MaMuJoCo agent layout, e.g. 3x1 (default from the file name)")
+    imp.add_argument("--quality", help="quality label, e.g. medium (MuJoCo: default from the file name)")
+    imp.add_argument("--episode-limit", type=int,
+                     help="time limit; episodes of exactly this length count as truncated (MuJoCo default 1000)")
+    imp.add_argument("--max-episodes", type=int, help="smac-torch only: import at most this many episodes")
+    imp.set_defaults(func=run_import)
+
+    try:
+        from omiga.cli.datasets_factory import register_factory
+    except ModuleNotFoundError as error:
+        if error.name != _FACTORY_MODULE:
+            raise
+    else:
+        register_factory(commands)
+
+
+# ------------------------------------------------------------------------------------------- info
+def run_info(args: argparse.Namespace) -> int:
+    if args.bins <= 0:
+        raise OmigaInputError("--bins", f"must be > 0, got {args.bins}")
+    dataset = load_dataset(args.file)
+    print("\n".join(describe(dataset, args.file, bins=args.bins)))
+    return 0
+
+
+def describe(dataset: MultiAgentDataset, path: Path, bins: int = 20) -> list[str]:
+    """The lines ``omiga datasets info`` prints for ``dataset`` stored at ``path``."""
+    meta = dataset.metadata
+    lengths = dataset.episode_lengths
+    stats = dataset.return_stats()
+    kind = "discrete (number of actions)" if dataset.discrete else "continuous"
+    rows = [
+        ("file", f"{path} ({_size(path.stat().st_size)} on disk)"),
+        ("env", meta.env),
+        ("scenario", meta.scenario),
+        ("agent_conf", meta.agent_conf or "-"),
+        ("quality", meta.quality or "-"),
+        ("obs_mode", meta.obs_mode),
+        ("transitions", f"{dataset.num_transitions:,}"),
+        ("episodes", f"{dataset.num_episodes:,} (length mean {lengths.mean():.1f}, min {lengths.min()}, "
+                     f"max {lengths.max()}; {int(dataset.terminal.sum())} terminal, {int(dataset.truncated.sum())} truncated)"),
+        ("agents", str(dataset.num_agents)),
+        ("obs sizes", f"{dataset.obs_sizes.tolist()} (padded to {dataset.obs.shape[2]})"),
+        ("state dim", str(dataset.state.shape[1])),
+        ("action sizes", f"{dataset.action_sizes.tolist()} {kind}" + (", with action masks" if dataset.avail is not None else "")),
+        ("returns", f"mean {stats['mean']:.2f}  std {stats['std']:.2f}  min {stats['min']:.2f}  max {stats['max']:.2f}"),
+    ]
+    width = max(len(name) for name, _ in rows)
+    lines = [f"{name:<{width}}  {value}" for name, value in rows]
+    lines.append("return histogram (episodes per bin):")
+    lines += return_histogram(dataset.episode_returns(), bins=bins)
+    return lines
+
+
+def return_histogram(returns: np.ndarray, bins: int = 20, width: int = 40) -> list[str]:
+    """Text histogram of episode returns: one line per bin with its range, a block-character bar and the count."""
+    counts, edges = np.histogram(returns, bins=bins)
+    peak = max(int(counts.max()), 1)
+    decimals = int(np.clip(1 - np.floor(np.log10(edges[1] - edges[0])), 0, 6))  # enough to tell bins apart
+    labels = [f"{value:.{decimals}f}" for value in edges]
+    label_width = max(len(label) for label in labels)
+    lines = []
+    for i, count in enumerate(counts):
+        eighths = round(8 * width * int(count) / peak)
+        bar = "█" * (eighths // 8) + (_BLOCKS[eighths % 8] if eighths % 8 else "")
+        lines.append(f"  {labels[i]:>{label_width}} .. {labels[i + 1]:>{label_width}} |{bar:<{width}} {count}")
+    return lines
+
+
+def _size(num_bytes: int) -> str:
+    """Human-readable file size (``12.3 MB``)."""
+    size, unit = float(num_bytes), "B"
+    for unit in ("B", "KB", "MB", "GB"):
+        if size < 1024 or unit == "GB":
+            break
+        size /= 1024
+    return f"{num_bytes} B" if unit == "B" else f"{size:.1f} {unit}"
+
+
+# ----------------------------------------------------------------------------------------- import
+def run_import(args: argparse.Namespace) -> int:
+    if args.src.resolve() == args.out.resolve():
+        raise OmigaInputError(args.out, "the output would overwrite the source")
+    if args.format == "mamujoco-hdf5":
+        if args.max_episodes is not None:
+            raise OmigaInputError("--max-episodes", "is only supported with --format smac-torch")
+        dataset = import_mamujoco_hdf5(args.src, scenario=args.scenario, agent_conf=args.agent_conf,
+                                       quality=args.quality,
+                                       episode_limit=1000 if args.episode_limit is None else args.episode_limit)
+    else:
+        if args.agent_conf is not None:
+            raise OmigaInputError("--agent-conf", "is only supported with --format mamujoco-hdf5")
+        dataset = import_smac_torch(args.src, scenario=args.scenario or "", quality=args.quality or "",
+                                    episode_limit=args.episode_limit, max_episodes=args.max_episodes)
+    checksum = save_dataset(dataset, args.out)
+    skipped = dataset.metadata.extra.get("skipped_episodes", 0)
+    print(f"wrote {args.out}: {dataset.num_transitions:,} transitions in {dataset.num_episodes:,} episodes "
+          f"({int(dataset.terminal.sum())} terminal, {int(dataset.truncated.sum())} truncated), checksum {checksum[:16]}")
+    if skipped:
+        print(f"skipped {skipped} episode(s) whose agents' trajectories differ in length")
+    return 0

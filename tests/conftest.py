@@ -1,0 +1,50 @@
+"""Shared fixtures: small synthetic datasets, saved dataset files, and an in-process CLI runner."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from types import ModuleType
+
+import pytest
+
+from helpers import make_synthetic_dataset
+from omiga.cli.main import main
+from omiga.data.format import MultiAgentDataset, save_dataset
+
+
+@pytest.fixture
+def torch() -> ModuleType:
+    """PyTorch (the optional ``omiga[torch]`` extra); tests of the SMAC torch files skip without it."""
+    return pytest.importorskip("torch")
+
+
+@pytest.fixture
+def continuous_dataset() -> MultiAgentDataset:
+    return make_synthetic_dataset(num_agents=3, discrete=False, episodes=5, seed=1)
+
+
+@pytest.fixture
+def discrete_dataset() -> MultiAgentDataset:
+    return make_synthetic_dataset(num_agents=4, discrete=True, episodes=5, seed=2)
+
+
+@pytest.fixture
+def saved_dataset(tmp_path: Path, continuous_dataset: MultiAgentDataset) -> Path:
+    """A valid omiga dataset file (the continuous synthetic dataset)."""
+    path = tmp_path / "synthetic.h5"
+    save_dataset(continuous_dataset, path)
+    return path
+
+
+@pytest.fixture
+def run_cli(capsys: pytest.CaptureFixture[str]) -> Callable[..., tuple[int, str, str]]:
+    """Run ``omiga ARGS...`` in this process; returns (exit code, stdout, stderr)."""
+
+    def run(*args: str | Path) -> tuple[int, str, str]:
+        capsys.readouterr()
+        code = main([str(arg) for arg in args])
+        out, err = capsys.readouterr()
+        return code, out, err
+
+    return run

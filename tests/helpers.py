@@ -1,0 +1,136 @@
+"""Test helpers shared by the whole suite (importable as ``helpers`` from any test module)."""
+
+from __future__ import annotations
+
+import os
+import shlex
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from omiga.data.format import DatasetMetadata, MultiAgentDataset
+
+LIMIT = 6  # episode limit of the paper-layout test files: small keeps them tiny
+
+
+def make_synthetic_dataset(num_agents: int = 3, discrete: bool = False, episodes: int = 4, seed: int = 0,
+                           episode_limit: int = 12, state_dim: int = 7, num_actions: int = 5) -> MultiAgentDataset:
+    """A small valid dataset with random content.
+
+    Agents get different observation sizes (zero-padded to the largest) and, when continuous, different
+    action sizes (zero-padded). Episode lengths vary in ``[2, episode_limit]``; the first episode runs
+    to the time limit and is ``truncated``, the others end ``terminal`` before it. Discrete datasets
+    carry action masks in which the chosen action is always available; agent ``i`` has
+    ``num_actions - i % 2`` actions.
+    """
+    if episodes < 1 or episode_limit < 2:
+        raise ValueError("need at least one episode and episode_limit >= 2")
+    rng = np.random.default_rng(seed)
+    lengths = np.concatenate([[episode_limit], rng.integers(2, episode_limit, size=episodes - 1)]).astype(np.int64)
+    T, E, N = int(lengths.sum()), episodes, num_agents
+    obs_sizes = np.array([4 + i % 3 for i in range(N)], np.int64)
+    O = int(obs_sizes.max())
+    pad = np.arange(O)[None, :] < obs_sizes[:, None]  # [N, O] true entries
+
+    def observations(rows: int) -> np.ndarray:
+        return (rng.normal(size=(rows, N, O)) * pad).astype(np.float32)
+
+    ends = np.cumsum(lengths) - 1
+    terminal = np.zeros(T, bool)
+    truncated = np.zeros(T, bool)
+    terminal[ends] = lengths < episode_limit
+    truncated[ends] = lengths == episode_limit
+    avail = final_avail = None
+    if discrete:
+        action_sizes = np.array([num_actions - i % 2 for i in range(N)], np.int64)
+        valid = np.arange(num_actions)[None, :] < action_sizes[:, None]  # [N, K]
+        avail = (rng.random((T, N, num_actions)) < 0.6) & valid
+        actions = np.stack([[rng.choice(np.flatnonzero(valid[i])) for i in range(N)] for _ in range(T)]).astype(np.int32)
+        np.put_along_axis(avail, actions[..., None].astype(np.int64), True, axis=-1)
+        final_avail = valid[None].repeat(E, axis=0)
+    else:
+        action_sizes = np.array([1 + i % 2 for i in range(N)], np.int64)
+        A = int(action_sizes.max())
+        action_pad = np.arange(A)[None, :] < action_sizes[:, None]
+        actions = (rng.uniform(-1, 1, size=(T, N, A)) * action_pad).astype(np.float32)
+    metadata = DatasetMetadata(env="smax" if discrete else "mamujoco", scenario="synthetic",
+                               agent_conf="" if discrete else f"{N}x1", quality="random",
+                               episode_limit=episode_limit, source="tests.helpers.make_synthetic_dataset",
+                               extra={"seed": seed})
+    return MultiAgentDataset(
+        state=rng.normal(size=(T, state_dim)).astype(np.float32), obs=observations(T), actions=actions,
+        reward=rng.normal(size=T).astype(np.float32), terminal=terminal, truncated=truncated,
+        episode_lengths=lengths, final_state=rng.normal(size=(E, state_dim)).astype(np.float32),
+        final_obs=observations(E), obs_sizes=obs_sizes, action_sizes=action_sizes, metadata=metadata,
+        avail=avail, final_avail=final_avail,
+    )
+
+
+# ------------------------------------------------------------ the paper's file layouts (importer tests)
+def write_paper_mujoco(path: Path, lengths: list[int], *, open_tail: int = 0, empty_after: int | None = None,
+                       num_agents: int = 3, obs_dim: int = 5, act_dim: int = 2, seed: int = 0,
+                       d_column: bool = True) -> dict[str, np.ndarray]:
+    """Write a file in the paper's layout: per episode its transitions then one d = 1 final row.
+
+    ``empty_after``: an extra d = 1 row right after that episode (an empty episode); ``open_tail``: rows
+    after the last d = 1 row (an episode cut by the end of the file). Returns the arrays written.
+    """
+    done: list[float] = []
+    for index, length in enumerate(lengths):
+        done += [0.0] * length + [1.0]
+        if index == empty_after:
+            done.append(1.0)
+    done += [0.0] * open_tail
+    T = len(done)
+    rng = np.random.default_rng(seed)
+    state = rng.normal(size=(T, obs_dim)).astype(np.float32)
+    arrays = {
+        "s": np.repeat(state[:, None], num_agents, axis=1),
+        "o": rng.normal(size=(T, num_agents, obs_dim)).astype(np.float32),
+        "a": (2.0 * rng.normal(size=(T, num_agents, act_dim))).astype(np.float32),  # unclipped, often outside [-1, 1]
+        "r": rng.normal(size=(T, 1)).astype(np.float32),
+        "d": np.asarray(done, np.float32).reshape(T, 1) if d_column else np.asarray(done, bool),
+    }
+    with h5py.File(path, "w") as f:
+        for key, array in arrays.items():
+            f.create_dataset(key, data=array)
+    return arrays
+
+
+N_AGENTS, G_DIM, OBS_DIM, N_ACTIONS = 3, 4, 5, 6
+
+
+def make_smac_episode(rng: np.random.Generator, length: int, *, done_last: bool = True,
+                      ragged: bool = False) -> list[list[list[Any]]]:
+    """One episode as MADT stored it: per agent a list of steps [g, o, [a], [r], [done], avail].
+
+    Each agent has its own global state (agent-specific states, as MAPPO's SMAC wrapper gives), agent 2
+    dies (done) two steps before the end, and the chosen action is always available.
+    """
+    episode = []
+    rewards = rng.normal(size=length).astype(np.float32)
+    for agent in range(N_AGENTS):
+        steps = []
+        for t in range(length - (1 if ragged and agent == 1 else 0)):
+            avail = (rng.random(N_ACTIONS) < 0.5).astype(np.int64)
+            action = int(rng.integers(N_ACTIONS))
+            avail[action] = 1
+            dead = agent == 2 and t >= length - 2
+            done = (t == length - 1 and done_last) or dead
+            steps.append([rng.normal(size=G_DIM).astype(np.float32), rng.normal(size=OBS_DIM).astype(np.float32),
+                          [np.int64(action)] if t % 2 else np.array([action]), np.array([rewards[t]]),
+                          [done], avail])
+        episode.append(steps)
+    return episode
+
+
+class Exploit:
+    """Unpickling this runs a shell command that creates the file ``target``."""
+
+    def __init__(self, target: Path):
+        self.target = target
+
+    def __reduce__(self) -> tuple[Any, tuple[str]]:
+        return os.system, (f"touch {shlex.quote(str(self.target))}",)

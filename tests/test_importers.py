@@ -1,0 +1,271 @@
+"""Importers of the paper's files: every transition, next row and end flag matches the paper's loaders.
+
+Reference semantics (the paper's code):
+- MuJoCo HDF5: rows with d = 1 are dropped (and the file's last row), next = row t + 1, mask = 1 - d[t + 1].
+- SMAC episode files: per agent and step (g, o, a, r[0]); next = the following step, or the step itself at
+  the end of the episode (whose end the paper always treats as terminal).
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import sys
+import zipfile
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+import h5py
+import numpy as np
+import pytest
+
+from helpers import LIMIT, N_ACTIONS, N_AGENTS, Exploit, make_smac_episode, write_paper_mujoco
+from omiga.data.format import MultiAgentDataset, load_dataset, save_dataset
+from omiga.data.importers import import_mamujoco_hdf5, import_smac_torch, parse_paper_name
+from omiga.errors import OmigaInputError
+
+
+def next_rows(dataset: MultiAgentDataset) -> dict[str, np.ndarray]:
+    """The next-step arrays of every transition: row t + 1 inside an episode, the episode's final_* row at its end."""
+    ends = np.cumsum(dataset.episode_lengths) - 1
+    out = {}
+    for name in ("state", "obs", "avail"):
+        array = getattr(dataset, name)
+        if array is None:
+            continue
+        following = np.concatenate([array[1:], array[:1]])
+        following[ends] = getattr(dataset, f"final_{name}")
+        out[name] = following
+    return out
+
+
+# ------------------------------------------------------------------------------------------ MuJoCo
+def paper_mujoco_loader(arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The paper's ReplayBuffer.load, restated."""
+    d = arrays["d"].reshape(len(arrays["d"]), 1).astype(np.float32)
+    T = d.shape[0]
+    rows, = np.where(np.logical_and(np.logical_not(d[:, 0]), np.arange(T) < T - 1))
+    return {"rows": rows, "o": arrays["o"][rows], "s": arrays["s"][rows], "a": arrays["a"][rows],
+            "r": arrays["r"][rows].reshape(-1), "mask": 1 - d[rows + 1, 0],
+            "s_next": arrays["s"][rows + 1], "o_next": arrays["o"][rows + 1]}
+
+
+@pytest.mark.parametrize("d_column", [True, False], ids=["d[T,1]", "d[T]"])
+def test_mamujoco_import_matches_paper_loader(tmp_path: Path, d_column: bool) -> None:
+    lengths = [LIMIT, 3, LIMIT, 1, 4]  # two time-limit episodes, three shorter terminal ones
+    path = tmp_path / "Hopper-v2-3x1-medium.hdf5"
+    arrays = write_paper_mujoco(path, lengths, open_tail=3, empty_after=1, d_column=d_column)
+    dataset = import_mamujoco_hdf5(path, episode_limit=LIMIT)
+    paper = paper_mujoco_loader(arrays)
+
+    # The same transitions in the same order, with the same next rows.
+    assert dataset.num_transitions == len(paper["rows"]) == sum(lengths) + 2
+    np.testing.assert_array_equal(dataset.obs, paper["o"])
+    np.testing.assert_array_equal(dataset.state, paper["s"][:, 0])
+    np.testing.assert_array_equal(dataset.actions, paper["a"])
+    np.testing.assert_array_equal(dataset.reward, paper["r"])
+    following = next_rows(dataset)
+    np.testing.assert_array_equal(following["obs"], paper["o_next"])
+    np.testing.assert_array_equal(following["state"], paper["s_next"][:, 0])
+    assert np.abs(dataset.actions).max() > 1  # actions kept unclipped
+
+    # Episodes: the empty one is dropped, the open tail of 3 rows is a 2-transition episode.
+    np.testing.assert_array_equal(dataset.episode_lengths, lengths + [2])
+    # End flags: the paper's mask = 0 ends are terminal, except time-limit ends, which are truncated;
+    # the open tail (mask = 1 at its last transition) is truncated too.
+    ends = np.cumsum(dataset.episode_lengths) - 1
+    at_limit = np.zeros(dataset.num_transitions, bool)
+    at_limit[ends] = dataset.episode_lengths == LIMIT
+    np.testing.assert_array_equal(dataset.terminal, (paper["mask"] == 0) & ~at_limit)
+    expected_truncated = at_limit.copy()
+    expected_truncated[ends[-1]] = True
+    np.testing.assert_array_equal(dataset.truncated, expected_truncated)
+
+    meta = dataset.metadata
+    assert (meta.env, meta.scenario, meta.agent_conf, meta.quality, meta.obs_mode, meta.episode_limit) == \
+        ("mamujoco", "Hopper", "3x1", "medium", "global", LIMIT)
+    save_dataset(dataset, tmp_path / "out.h5")
+    assert load_dataset(tmp_path / "out.h5").checksum() == dataset.checksum()
+
+
+@pytest.mark.parametrize("name, expected", [
+    ("Hopper-v2-3x1-medium", ("Hopper", "3x1", "medium")),
+    ("HalfCheetah-v2-6x1-medium-replay", ("HalfCheetah", "6x1", "medium-replay")),
+    ("Ant-v2-2x4-medium-expert", ("Ant", "2x4", "medium-expert")),
+    ("Ant-2x4d-expert", ("Ant", "2x4d", "expert")),
+    ("hopper_medium", None),
+    ("Hopper-v2-medium", None),
+])
+def test_parse_paper_name(name: str, expected: tuple[str, str, str] | None) -> None:
+    assert parse_paper_name(name) == expected
+
+
+def test_mamujoco_metadata_from_arguments(tmp_path: Path) -> None:
+    path = tmp_path / "data.hdf5"
+    write_paper_mujoco(path, [2, LIMIT])
+    with pytest.raises(OmigaInputError, match=r"cannot tell --scenario, --agent-conf, --quality from the file name"):
+        import_mamujoco_hdf5(path, episode_limit=LIMIT)
+    with pytest.raises(OmigaInputError, match=r"cannot tell --quality"):
+        import_mamujoco_hdf5(path, scenario="Ant", agent_conf="2x4", episode_limit=LIMIT)
+    dataset = import_mamujoco_hdf5(path, scenario="Ant", agent_conf="2x4", quality="expert", episode_limit=LIMIT)
+    assert (dataset.metadata.scenario, dataset.metadata.quality) == ("Ant", "expert")
+    named = tmp_path / "Hopper-v2-3x1-medium.hdf5"
+    os.replace(path, named)
+    assert import_mamujoco_hdf5(named, quality="expert", episode_limit=LIMIT).metadata.quality == "expert"
+
+
+def _overwrite(path: Path, key: str, array: np.ndarray) -> None:
+    with h5py.File(path, "r+") as f:
+        del f[key]
+        f.create_dataset(key, data=array)
+
+
+@pytest.mark.parametrize("damage, message", [
+    (lambda p, a: _overwrite(p, "s", a["s"] + np.arange(3, dtype=np.float32)[None, :, None]),
+     "'s' differs between agents 0 and 1 at row 0"),
+    (lambda p, a: _overwrite(p, "o", a["o"][:-1]), "'o' has shape"),
+    (lambda p, a: _overwrite(p, "r", a["r"][:, :1].repeat(2, axis=1)), "'r' has shape"),
+    (lambda p, a: _overwrite(p, "d", a["d"] * 2), "'d' holds values other than 0 and 1"),
+    (lambda p, a: _overwrite(p, "a", np.where(np.arange(a["a"].size).reshape(a["a"].shape) % 7 == 3, np.nan, a["a"])),
+     "'a' contains"),
+])
+def test_mamujoco_bad_files(tmp_path: Path, damage, message: str) -> None:
+    path = tmp_path / "Hopper-v2-3x1-medium.hdf5"
+    damage(path, write_paper_mujoco(path, [2, LIMIT]))
+    with pytest.raises(OmigaInputError) as caught:
+        import_mamujoco_hdf5(path, episode_limit=LIMIT)
+    assert message in str(caught.value) and str(path) in str(caught.value)
+
+
+def test_mamujoco_episode_over_the_limit(tmp_path: Path) -> None:
+    path = tmp_path / "Hopper-v2-3x1-medium.hdf5"
+    write_paper_mujoco(path, [2, LIMIT + 1])
+    with pytest.raises(OmigaInputError, match=f"episode 1 has {LIMIT + 1} transitions, more than --episode-limit {LIMIT}"):
+        import_mamujoco_hdf5(path, episode_limit=LIMIT)
+
+
+# -------------------------------------------------------------------------------------------- SMAC
+def paper_smac_loader(episodes: list[list[list[list[Any]]]]) -> dict[str, np.ndarray]:
+    """The paper's load_data, restated per transition (agents stacked on axis 1)."""
+    g, o, a, r, g_next, o_next, ava_next = ([] for _ in range(7))
+    for episode in episodes:
+        for i in range(len(episode[0])):
+            nxt = min(i + 1, len(episode[0]) - 1)
+            g.append(np.concatenate([np.asarray(traj[i][0]) for traj in episode]))
+            o.append([traj[i][1] for traj in episode])
+            a.append([int(np.asarray(traj[i][2]).reshape(-1)[0]) for traj in episode])
+            r.append(episode[0][i][3][0])
+            g_next.append(np.concatenate([np.asarray(traj[nxt][0]) for traj in episode]))
+            o_next.append([traj[nxt][1] for traj in episode])
+            ava_next.append([traj[nxt][5] for traj in episode])
+    return {key: np.asarray(value) for key, value in
+            dict(g=g, o=o, a=a, r=r, g_next=g_next, o_next=o_next, ava_next=ava_next).items()}
+
+
+@pytest.fixture
+def smac_dir(tmp_path: Path, torch: ModuleType) -> tuple[Path, list[list[list[list[Any]]]]]:
+    """A directory of episode files; returns it and the usable episodes in the importer's (sorted) order."""
+    rng = np.random.default_rng(7)
+    folder = tmp_path / "5m_vs_6m" / "good"
+    folder.mkdir(parents=True)
+    last = make_smac_episode(rng, 4, done_last=False)
+    pair = [make_smac_episode(rng, 5), make_smac_episode(rng, LIMIT)]
+    torch.save(last, folder / "ep_10.pt")  # written first, read last
+    torch.save(make_smac_episode(rng, 3, ragged=True), folder / "ep_05.pt")  # skipped, as the paper does
+    torch.save(pair, folder / "ep_02.pt")  # a file holding a list of episodes
+    return folder, [*pair, last]
+
+
+def test_smac_import_matches_paper_loader(smac_dir: tuple[Path, list]) -> None:
+    folder, episodes = smac_dir
+    dataset = import_smac_torch(folder, scenario="5m_vs_6m", quality="good")
+    paper = paper_smac_loader(episodes)
+    np.testing.assert_array_equal(dataset.episode_lengths, [5, LIMIT, 4])
+    np.testing.assert_array_equal(dataset.state, paper["g"])
+    np.testing.assert_array_equal(dataset.obs, paper["o"])
+    np.testing.assert_array_equal(dataset.actions, paper["a"])
+    np.testing.assert_array_equal(dataset.reward, paper["r"])
+    following = next_rows(dataset)
+    np.testing.assert_array_equal(following["state"], paper["g_next"])
+    np.testing.assert_array_equal(following["obs"], paper["o_next"])
+    np.testing.assert_array_equal(following["avail"], paper["ava_next"].astype(bool))
+    avail = np.asarray([[traj[i][5] for traj in ep] for ep in episodes for i in range(len(ep[0]))], bool)
+    np.testing.assert_array_equal(dataset.avail, avail)
+    assert dataset.actions.dtype == np.int32 and dataset.discrete
+    # Ends: terminal where the last step's done flags are set; the third episode stopped without them.
+    ends = np.cumsum(dataset.episode_lengths) - 1
+    np.testing.assert_array_equal(dataset.terminal[ends], [True, True, False])
+    np.testing.assert_array_equal(dataset.truncated[ends], [False, False, True])
+    assert dataset.terminal.sum() + dataset.truncated.sum() == 3
+    meta = dataset.metadata
+    assert (meta.env, meta.scenario, meta.quality, meta.extra["skipped_episodes"]) == ("smac", "5m_vs_6m", "good", 1)
+    np.testing.assert_array_equal(dataset.action_sizes, [N_ACTIONS] * N_AGENTS)
+
+
+def test_smac_episode_limit_and_max_episodes(smac_dir: tuple[Path, list]) -> None:
+    folder, _ = smac_dir
+    dataset = import_smac_torch(folder, scenario="5m_vs_6m", episode_limit=LIMIT)
+    np.testing.assert_array_equal(dataset.truncated[np.cumsum(dataset.episode_lengths) - 1], [False, True, True])
+    assert dataset.metadata.episode_limit == LIMIT
+    first_two = import_smac_torch(folder, scenario="5m_vs_6m", max_episodes=2)
+    np.testing.assert_array_equal(first_two.episode_lengths, [5, LIMIT])
+    single = import_smac_torch(folder / "ep_10.pt", scenario="5m_vs_6m")
+    assert single.num_episodes == 1 and single.metadata.episode_limit == 4
+
+
+def test_smac_reads_files_written_under_numpy_1(tmp_path: Path, torch: ModuleType) -> None:
+    """numpy 1.x pickles name numpy.core.multiarray; rewrite a file that way and import it."""
+    source = tmp_path / "new.pt"
+    torch.save(make_smac_episode(np.random.default_rng(0), 3), source)
+    with zipfile.ZipFile(source) as archive:
+        entries = {info.filename: archive.read(info) for info in archive.infolist()}
+    pickled = next(name for name in entries if name.endswith("data.pkl"))
+    assert b"numpy._core.multiarray" in entries[pickled]
+    entries[pickled] = entries[pickled].replace(b"numpy._core.multiarray", b"numpy.core.multiarray")
+    old = tmp_path / "old.pt"
+    with zipfile.ZipFile(old, "w") as archive:
+        for name, data in entries.items():
+            archive.writestr(name, data)
+    np.testing.assert_array_equal(import_smac_torch(old, scenario="3m").obs, import_smac_torch(source, scenario="3m").obs)
+
+
+@pytest.mark.parametrize("writer", ["torch.save", "pickle.dump"])
+def test_smac_refuses_malicious_pickles_without_side_effects(tmp_path: Path, writer: str, torch: ModuleType) -> None:
+    target = tmp_path / "pwned"
+    path = tmp_path / "episode.pt"
+    payload = [[[np.zeros(2), np.zeros(2), [0], [0.0], True, Exploit(target)]]]
+    if writer == "torch.save":
+        torch.save(payload, path)
+    else:
+        with open(path, "wb") as f:
+            pickle.dump(payload, f)
+    with pytest.raises(OmigaInputError, match="refuses to unpickle arbitrary objects") as caught:
+        import_smac_torch(path, scenario="3m")
+    assert str(path) in str(caught.value) and "\n" not in str(caught.value)
+    assert not target.exists()
+
+
+def test_smac_bad_inputs(tmp_path: Path, torch: ModuleType) -> None:
+    good = tmp_path / "good.pt"
+    torch.save(make_smac_episode(np.random.default_rng(1), 3), good)
+    cut = tmp_path / "cut.pt"
+    cut.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
+    with pytest.raises(OmigaInputError, match="not a readable torch file"):
+        import_smac_torch(cut, scenario="3m")
+    odd = tmp_path / "odd.pt"
+    torch.save({"not": "episodes"}, odd)
+    with pytest.raises(OmigaInputError, match="not the SMAC episode layout"):
+        import_smac_torch(odd, scenario="3m")
+    with pytest.raises(OmigaInputError, match="no such file or directory"):
+        import_smac_torch(tmp_path / "missing", scenario="3m")
+    with pytest.raises(OmigaInputError, match="--scenario: the SMAC map name is required"):
+        import_smac_torch(good, scenario="")
+
+
+def test_smac_without_torch(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    episode = tmp_path / "0.pt"
+    episode.write_bytes(b"PK")
+    monkeypatch.setitem(sys.modules, "torch", None)  # as if PyTorch were not installed
+    with pytest.raises(OmigaInputError, match=r"0.pt: reading SMAC torch files needs PyTorch: pip install 'omiga\[torch\]'"):
+        import_smac_torch(episode, scenario="3m")
