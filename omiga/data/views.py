@@ -23,7 +23,7 @@ def global_view(state: jnp.ndarray, num_agents: int) -> jnp.ndarray:
     return (x - mean) / jnp.maximum(std, 1e-8)
 
 
-def agent_inputs(mode: str, stored_mode: str, state: jnp.ndarray, obs: jnp.ndarray) -> jnp.ndarray:
+def agent_inputs(mode: str, stored_mode: str, state: jnp.ndarray, obs: jnp.ndarray | None, num_agents: int) -> jnp.ndarray:
     """The learner's per-agent inputs [..., N, D] for observation ``mode`` from stored ``state``/``obs``.
 
     ``stored_mode`` says what ``obs`` already holds (imported paper files store the global view).
@@ -31,7 +31,7 @@ def agent_inputs(mode: str, stored_mode: str, state: jnp.ndarray, obs: jnp.ndarr
     if mode == stored_mode:
         return obs
     if mode == "global":
-        return global_view(state, obs.shape[-2])
+        return global_view(state, num_agents)
     raise ValueError(f"cannot derive observation mode '{mode}' from stored '{stored_mode}' observations")
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -72,12 +73,14 @@ class VecEnv(Protocol):
     spec: EnvSpec
     num_envs: int
 
-    def reset(self, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-        """Reset every copy (copy e seeded with ``seed + e``); returns (obs [E,N,O], state [E,S], avail)."""
+    def reset(self, seed: int | Sequence[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """Reset every copy (copy e seeded with ``seed + e``, or with ``seed[e]`` for a sequence);
+        returns (obs [E,N,O], state [E,S], avail)."""
         ...
 
-    def step(self, actions: np.ndarray) -> StepResult:
-        """Apply actions [E, N, A] (continuous) or [E, N] (discrete) to every copy."""
+    def step(self, actions: np.ndarray, active: np.ndarray | None = None) -> StepResult:
+        """Apply actions [E, N, A] (continuous) or [E, N] (discrete) to every copy, or only to the copies
+        where ``active [E]`` is true (the others stay as they are and report zero reward)."""
         ...
 
     def close(self) -> None: ...

@@ -10,6 +10,7 @@ MaMuJoCo's own observation factorisation when that reproduces the wrapper's obse
 from __future__ import annotations
 
 import warnings
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -103,23 +104,28 @@ class MaMuJoCoVecEnv:
         self._obs = np.zeros(shape, np.float32)
         self._state = np.zeros((num_envs, self.spec.state_dim), np.float32)
 
-    def reset(self, seed: int) -> tuple[np.ndarray, np.ndarray, None]:
+    def reset(self, seed: int | Sequence[int]) -> tuple[np.ndarray, np.ndarray, None]:
+        seeds = [seed + e for e in range(self.num_envs)] if isinstance(seed, int) else list(seed)
+        if len(seeds) != self.num_envs:
+            raise ValueError(f"reset got {len(seeds)} seeds for {self.num_envs} copies")
         for e, copy in enumerate(self.copies):
-            state, _ = copy.raw.reset(seed=seed + e)
+            state, _ = copy.raw.reset(seed=int(seeds[e]))
             copy.t = 0
             self._state[e] = state
             copy.local_obs(state, self._obs[e])
         return self._obs.copy(), self._state.copy(), None
 
-    def step(self, actions: np.ndarray) -> StepResult:
+    def step(self, actions: np.ndarray, active: np.ndarray | None = None) -> StepResult:
         actions = np.asarray(actions, dtype=np.float64)
         E = self.num_envs
         reward = np.zeros(E, np.float32)
         terminal = np.zeros(E, bool)
         truncated = np.zeros(E, bool)
-        final_obs = np.empty_like(self._obs)
-        final_state = np.empty_like(self._state)
+        final_obs = self._obs.copy()
+        final_state = self._state.copy()
         for e, copy in enumerate(self.copies):
+            if active is not None and not active[e]:
+                continue
             state, r, term, _, _ = copy.raw.step(copy.global_action(actions[e]))
             copy.t += 1
             reward[e], terminal[e] = r, term

@@ -1,0 +1,51 @@
+"""Algorithms on one learner interface (:mod:`omiga.algos.base`), looked up by name."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from omiga.algos.base import Batch, Learner, LearnerSpec, config_replace
+from omiga.algos.omiga import Omiga, OmigaConfig
+from omiga.errors import OmigaInputError
+
+
+@dataclass(frozen=True)
+class AlgorithmEntry:
+    """A registered algorithm: its learner class, config class and the config it starts from."""
+
+    learner: type
+    config: type
+    defaults: tuple[tuple[str, Any], ...] = ()
+    description: str = ""
+
+
+ALGORITHMS: dict[str, AlgorithmEntry] = {
+    "omiga": AlgorithmEntry(Omiga, OmigaConfig, (), "OMIGA (global-to-local implicit value regularisation)"),
+    "omiga-w/o-w": AlgorithmEntry(Omiga, OmigaConfig, (("weighting", "none"),), "ablation: no w in the regulariser"),
+    "omiga-local-w": AlgorithmEntry(Omiga, OmigaConfig, (("weighting", "local"),), "ablation: w_i from o_i only"),
+}
+ALIASES = {"omiga-wo-w": "omiga-w/o-w"}
+
+
+def algorithm_entry(name: str) -> AlgorithmEntry:
+    name = ALIASES.get(name, name)
+    if name not in ALGORITHMS:
+        raise OmigaInputError("--algo", f"unknown algorithm '{name}' (known: {', '.join(ALGORITHMS)})")
+    return ALGORITHMS[name]
+
+
+def make_config(name: str, **overrides: Any) -> Any:
+    """The config of algorithm ``name`` with its registered defaults and ``overrides`` applied."""
+    entry = algorithm_entry(name)
+    return config_replace(entry.config(**dict(entry.defaults)), **overrides)
+
+
+def make_learner(name: str, spec: LearnerSpec, **overrides: Any) -> Learner:
+    """Build algorithm ``name`` for ``spec``; ``overrides`` replace config fields by name."""
+    learner = algorithm_entry(name).learner(spec, make_config(name, **overrides))
+    learner.registry_name = ALIASES.get(name, name)  # the variant's name, stored with runs
+    return learner
+
+
+__all__ = ["ALGORITHMS", "Batch", "Learner", "LearnerSpec", "make_config", "make_learner", "algorithm_entry"]

@@ -1,0 +1,115 @@
+"""The learner interface every algorithm implements, and the pieces they share.
+
+A learner is a small object holding its (frozen, hashable) config and the task's :class:`LearnerSpec`,
+with pure functions over a pytree state:
+
+* ``init(key) -> state``
+* ``update(state, batch, key) -> (state, metrics)``  (one gradient step on one minibatch)
+* ``act(policy_params, obs, avail, key, deterministic) -> actions``
+* ``policy_params(state) -> params`` (what evaluation and ``act`` need)
+
+Because the state is a pytree, :mod:`omiga.train` jits, scans (many updates per dispatch), vmaps
+(seeds as a batch dimension) and checkpoints every algorithm the same way.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any, ClassVar, Protocol
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+
+Params = Any
+Metrics = dict[str, jnp.ndarray]
+
+
+@dataclass(frozen=True)
+class LearnerSpec:
+    """The sizes a learner is built for.
+
+    Attributes:
+        num_agents: N.
+        obs_dim: size of each agent's learner input (after the observation view, without the agent id).
+        state_dim: size of the global state S (mixer input).
+        action_sizes: per-agent action size (continuous) or number of actions (discrete).
+        discrete: discrete actions (with available-action masks) or continuous in [-1, 1].
+    """
+
+    num_agents: int
+    obs_dim: int
+    state_dim: int
+    action_sizes: tuple[int, ...]
+    discrete: bool
+
+    @property
+    def action_dim(self) -> int:
+        return max(self.action_sizes)
+
+    def action_mask(self) -> np.ndarray:
+        """[N, A] float mask of each agent's real action dimensions (continuous actions)."""
+        return (np.arange(self.action_dim)[None, :] < np.asarray(self.action_sizes)[:, None]).astype(np.float32)
+
+
+class Batch(struct.PyTreeNode):
+    """A minibatch of transitions, B rows. ``obs`` are already the learner's inputs [B, N, D]."""
+
+    obs: jnp.ndarray            # [B, N, D]
+    state: jnp.ndarray          # [B, S]
+    actions: jnp.ndarray        # [B, N, A] float or [B, N] int
+    reward: jnp.ndarray         # [B]
+    terminal: jnp.ndarray       # [B] float: 1 where the transition reached a true terminal state
+    next_obs: jnp.ndarray       # [B, N, D]
+    next_state: jnp.ndarray     # [B, S]
+    avail: jnp.ndarray | None = None       # [B, N, K] bool
+    next_avail: jnp.ndarray | None = None  # [B, N, K] bool
+
+
+class Learner(Protocol):
+    """What :mod:`omiga.train` needs from an algorithm (see the module docstring)."""
+
+    name: ClassVar[str]
+    spec: LearnerSpec
+    config: Any
+
+    def init(self, key: jax.Array) -> Any: ...
+
+    def update(self, state: Any, batch: Batch, key: jax.Array) -> tuple[Any, Metrics]: ...
+
+    def act(self, policy_params: Params, obs: jnp.ndarray, avail: jnp.ndarray | None, key: jax.Array,
+            deterministic: bool) -> jnp.ndarray: ...
+
+    def policy_params(self, state: Any) -> Params: ...
+
+
+def adam(learning_rate: float, grad_clip: float | None) -> optax.GradientTransformation:
+    """Adam with optional global gradient-norm clipping (the paper clips every optimiser at 1.0)."""
+    steps = [optax.clip_by_global_norm(grad_clip)] if grad_clip else []
+    return optax.chain(*steps, optax.adam(learning_rate))
+
+
+def soft_update(target: Params, online: Params, tau: float) -> Params:
+    """Polyak averaging: target <- tau * online + (1 - tau) * target."""
+    return jax.tree_util.tree_map(lambda t, o: (1.0 - tau) * t + tau * o, target, online)
+
+
+def apply_gradients(optimiser: optax.GradientTransformation, params: Params, opt_state: Any,
+                    grads: Params) -> tuple[Params, Any, jnp.ndarray]:
+    """One optimiser step; also returns the (pre-clip) gradient norm for logging."""
+    updates, opt_state = optimiser.update(grads, opt_state, params)
+    return optax.apply_updates(params, updates), opt_state, optax.global_norm(grads)
+
+
+def config_replace(config: Any, **overrides: Any) -> Any:
+    """``dataclasses.replace`` with a clear error for unknown field names."""
+    names = {f.name for f in dataclasses.fields(config)}
+    unknown = sorted(set(overrides) - names)
+    if unknown:
+        from omiga.errors import OmigaInputError
+
+        raise OmigaInputError(type(config).__name__, f"unknown option(s) {unknown} (known: {sorted(names)})")
+    return dataclasses.replace(config, **overrides)

@@ -1,0 +1,207 @@
+"""OMIGA: Offline Multi-agent RL with Implicit Global-to-local value regularisation (Wang et al., NeurIPS 2023).
+
+Per agent i: local Q_i(o_i, a_i), local V_i(o_i), policy pi_i(a_i | o_i). A mixer gives w_i(o) >= 0
+and b(o), and decomposes both global values with the same weights:
+
+    Q_tot(o, a) = sum_i w_i(o) Q_i(o_i, a_i) + b(o)        V_tot(o) = sum_i w_i(o) V_i(o_i) + b(o)
+
+Each gradient step minimises three in-sample losses (the paper's Algorithm 1):
+
+1. local values (implicit V objective, eq. :func:`v_objective`)
+       L_V = E_D[ exp(w_i (Q_i - V_i) / alpha) + w_i V_i / alpha ]
+   whose minimiser satisfies E_mu[ exp(w_i (Q_i - V_i) / alpha) ] = 1; Q_i and w come from the targets.
+2. local Q, w and b (TD on the decomposed global Q, eq. :func:`td_target`)
+       L_Q = E_D[ (r + gamma (1 - terminal) V_tot'(o') - Q_tot(o, a))^2 ]   with target V and mixer.
+3. policies (advantage-weighted regression, eq. :func:`policy_weights`, :func:`weighted_log_likelihood`)
+       L_pi = -E_D[ exp(w_i (Q_i - V_i) / alpha) log pi_i(a_i | o_i) ]   with the weights held fixed.
+
+Targets for Q, V and the mixer follow by Polyak averaging (tau). Ablations (``weighting``):
+``"global"`` (OMIGA), ``"none"`` (``omiga-w/o-w``: w = 1 in the V objective and the policy weight; the
+mixer still decomposes Q_tot for the TD loss) and ``"local"`` (``omiga-local-w``: w_i from o_i only).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from omiga.algos.base import Batch, LearnerSpec, Metrics, Params, adam, apply_gradients, soft_update
+from omiga.nets.critics import Actor, LocalQ, LocalV, actor_action, actor_log_prob
+from omiga.nets.mixer import LocalWeightMixer, StateMixer, mix
+
+EXPONENT_CLIP = 10.0
+
+
+@dataclass(frozen=True)
+class OmigaConfig:
+    """OMIGA hyperparameters (defaults: the paper's multi-agent MuJoCo settings).
+
+    Attributes:
+        alpha: regularisation temperature; the paper uses 10 (1 on HalfCheetah-medium).
+        gamma: discount factor.
+        tau: Polyak rate of the target networks.
+        q_lr: Adam learning rate of Q_i and the mixer.
+        v_lr: Adam learning rate of V_i.
+        policy_lr: Adam learning rate of pi_i.
+        hidden: hidden layer widths of Q, V and the policy (ReLU).
+        mixer_hidden: hidden width of the mixer's w and b heads.
+        grad_clip: global gradient-norm clip of every optimiser (None: no clip).
+        shared_params: one network for all agents with a one-hot id appended (paper), or separate
+            per-agent parameters evaluated as a batched matmul.
+        weighting: ``"global"`` (OMIGA), ``"none"`` (omiga-w/o-w) or ``"local"`` (omiga-local-w).
+        compute_dtype: ``"float32"``, or ``"bfloat16"`` for bf16 matmul inputs with float32 accumulation
+            (float32 weights, optimiser and losses).
+    """
+
+    alpha: float = 10.0
+    gamma: float = 0.99
+    tau: float = 0.005
+    q_lr: float = 5e-4
+    v_lr: float = 5e-4
+    policy_lr: float = 5e-4
+    hidden: tuple[int, ...] = (256, 256)
+    mixer_hidden: int = 64
+    grad_clip: float | None = 1.0
+    shared_params: bool = True
+    weighting: str = "global"
+    compute_dtype: str = "float32"
+
+    def __post_init__(self) -> None:
+        if self.weighting not in ("global", "none", "local"):
+            raise ValueError(f"weighting must be 'global', 'none' or 'local', got {self.weighting!r}")
+        if self.alpha <= 0:
+            raise ValueError(f"alpha must be > 0, got {self.alpha}")
+
+
+class OmigaState(struct.PyTreeNode):
+    params: dict[str, Params]   # q, mixer, v, policy
+    target: dict[str, Params]   # q, mixer, v
+    opt: dict[str, Any]         # critic (q + mixer), v, policy
+    step: jnp.ndarray
+
+
+# ----------------------------------------------------------------------------------------- equations
+def v_objective(w: jnp.ndarray, q: jnp.ndarray, v: jnp.ndarray, alpha: float) -> jnp.ndarray:
+    """L_V = mean[ exp(w (Q - V) / alpha) + w V / alpha ] in a numerically stable form.
+
+    z = clip(w (Q - V) / alpha, -10, 10) and m = max(max z, -1) (held fixed); the loss is scaled by
+    exp(-m), which keeps exp() bounded without moving the minimiser:
+        mean[ exp(z - m) + exp(-m) w V / alpha ].
+    """
+    z = jnp.clip(w * (q - v) / alpha, -EXPONENT_CLIP, EXPONENT_CLIP)
+    m = jax.lax.stop_gradient(jnp.maximum(jnp.max(z), -1.0))
+    return jnp.mean(jnp.exp(z - m) + jnp.exp(-m) * w * v / alpha)
+
+
+def td_target(reward: jnp.ndarray, terminal: jnp.ndarray, gamma: float, next_v_tot: jnp.ndarray) -> jnp.ndarray:
+    """y = r + gamma (1 - terminal) V_tot'(o')."""
+    return reward + gamma * (1.0 - terminal) * next_v_tot
+
+
+def policy_weights(w: jnp.ndarray, q: jnp.ndarray, v: jnp.ndarray, alpha: float) -> jnp.ndarray:
+    """exp(clip(w_i (Q_i - V_i) / alpha, -10, 10)), held fixed in the policy loss -> [B, N]."""
+    return jax.lax.stop_gradient(jnp.exp(jnp.clip(w * (q - v) / alpha, -EXPONENT_CLIP, EXPONENT_CLIP)))
+
+
+def weighted_log_likelihood(weights: jnp.ndarray, log_prob: jnp.ndarray) -> jnp.ndarray:
+    """L_pi = -mean[ weight * log pi_i(a_i | o_i) ] (advantage-weighted regression)."""
+    return -jnp.mean(weights * log_prob)
+
+
+# ------------------------------------------------------------------------------------------ learner
+class Omiga:
+    """OMIGA on the :class:`omiga.algos.base.Learner` interface."""
+
+    name: ClassVar[str] = "omiga"
+
+    def __init__(self, spec: LearnerSpec, config: OmigaConfig = OmigaConfig()):
+        self.spec, self.config = spec, config
+        c, n = config, spec.num_agents
+        self.q_net = LocalQ(c.hidden, n, spec.action_dim, spec.discrete, c.shared_params, c.compute_dtype)
+        self.v_net = LocalV(c.hidden, n, c.shared_params, c.compute_dtype)
+        self.actor = Actor(c.hidden, n, spec.action_dim, spec.discrete, c.shared_params, c.compute_dtype)
+        mixer_type = LocalWeightMixer if c.weighting == "local" else StateMixer
+        self.mixer: nn.Module = mixer_type(n, c.mixer_hidden, c.compute_dtype)
+        self.critic_opt = adam(c.q_lr, c.grad_clip)
+        self.v_opt = adam(c.v_lr, c.grad_clip)
+        self.policy_opt = adam(c.policy_lr, c.grad_clip)
+        self.action_mask = jnp.asarray(spec.action_mask())
+
+    def _dummy_inputs(self) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+        s = self.spec
+        obs = jnp.zeros((1, s.num_agents, s.obs_dim))
+        actions = jnp.zeros((1, s.num_agents), jnp.int32) if s.discrete else jnp.zeros((1, s.num_agents, s.action_dim))
+        return obs, jnp.zeros((1, s.state_dim)), actions
+
+    def init(self, key: jax.Array) -> OmigaState:
+        obs, state, actions = self._dummy_inputs()
+        kq, km, kv, kp = jax.random.split(key, 4)
+        params = {"q": self.q_net.init(kq, obs, actions), "mixer": self.mixer.init(km, state, obs),
+                  "v": self.v_net.init(kv, obs), "policy": self.actor.init(kp, obs)}
+        opt = {"critic": self.critic_opt.init({"q": params["q"], "mixer": params["mixer"]}),
+               "v": self.v_opt.init(params["v"]), "policy": self.policy_opt.init(params["policy"])}
+        target = {name: params[name] for name in ("q", "mixer", "v")}
+        return OmigaState(params=params, target=target, opt=opt, step=jnp.zeros((), jnp.int32))
+
+    def _regularisation_weight(self, w: jnp.ndarray) -> jnp.ndarray:
+        return jnp.ones_like(w) if self.config.weighting == "none" else w
+
+    def update(self, state: OmigaState, batch: Batch, key: jax.Array) -> tuple[OmigaState, Metrics]:
+        del key  # every OMIGA loss is in-sample: no sampling inside the update
+        c = self.config
+        params, target = state.params, state.target
+
+        # Fixed quantities from the target networks.
+        q_target = self.q_net.apply(target["q"], batch.obs, batch.actions)
+        w_target, _ = self.mixer.apply(target["mixer"], batch.state, batch.obs)
+        w_reg = self._regularisation_weight(w_target)
+        next_w, next_b = self.mixer.apply(target["mixer"], batch.next_state, batch.next_obs)
+        next_v_tot = mix(next_w, self.v_net.apply(target["v"], batch.next_obs), next_b)
+        y = td_target(batch.reward, batch.terminal, c.gamma, next_v_tot)
+
+        def critic_loss(critic: dict[str, Params]) -> tuple[jnp.ndarray, jnp.ndarray]:
+            w, b = self.mixer.apply(critic["mixer"], batch.state, batch.obs)
+            q_tot = mix(w, self.q_net.apply(critic["q"], batch.obs, batch.actions), b)
+            return jnp.mean((y - q_tot) ** 2), q_tot
+
+        def value_loss(v_params: Params) -> tuple[jnp.ndarray, jnp.ndarray]:
+            v = self.v_net.apply(v_params, batch.obs)
+            return v_objective(w_reg, q_target, v, c.alpha), v
+
+        critic = {"q": params["q"], "mixer": params["mixer"]}
+        (q_loss, q_tot), critic_grads = jax.value_and_grad(critic_loss, has_aux=True)(critic)
+        (v_loss, v), v_grads = jax.value_and_grad(value_loss, has_aux=True)(params["v"])
+        weights = policy_weights(w_reg, q_target, v, c.alpha)
+
+        def policy_loss(policy: Params) -> jnp.ndarray:
+            out = self.actor.apply(policy, batch.obs)
+            log_prob = actor_log_prob(self.spec.discrete, out, batch.actions, batch.avail, self.action_mask)
+            return weighted_log_likelihood(weights, log_prob)
+
+        pi_loss, policy_grads = jax.value_and_grad(policy_loss)(params["policy"])
+
+        critic, critic_opt, critic_norm = apply_gradients(self.critic_opt, critic, state.opt["critic"], critic_grads)
+        v_params, v_opt, v_norm = apply_gradients(self.v_opt, params["v"], state.opt["v"], v_grads)
+        policy, policy_opt, policy_norm = apply_gradients(self.policy_opt, params["policy"], state.opt["policy"], policy_grads)
+        new_params = {"q": critic["q"], "mixer": critic["mixer"], "v": v_params, "policy": policy}
+        new_target = soft_update(target, {name: new_params[name] for name in target}, c.tau)
+        metrics = {"q_loss": q_loss, "v_loss": v_loss, "policy_loss": pi_loss, "q_tot": jnp.mean(q_tot),
+                   "v_mean": jnp.mean(v), "w_mean": jnp.mean(w_target), "weight_mean": jnp.mean(weights),
+                   "weight_max": jnp.max(weights), "critic_grad_norm": critic_norm, "v_grad_norm": v_norm,
+                   "policy_grad_norm": policy_norm}
+        new_state = OmigaState(params=new_params, target=new_target,
+                               opt={"critic": critic_opt, "v": v_opt, "policy": policy_opt}, step=state.step + 1)
+        return new_state, metrics
+
+    def policy_params(self, state: OmigaState) -> Params:
+        return state.params["policy"]
+
+    def act(self, policy_params: Params, obs: jnp.ndarray, avail: jnp.ndarray | None, key: jax.Array,
+            deterministic: bool) -> jnp.ndarray:
+        out = self.actor.apply(policy_params, obs)
+        return actor_action(self.spec.discrete, out, avail, self.action_mask, key, deterministic)

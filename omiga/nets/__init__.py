@@ -1,0 +1,1 @@
+"""Networks: layers and agent-batched MLPs, policy distributions, value-decomposition mixers."""

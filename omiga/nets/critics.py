@@ -1,0 +1,83 @@
+"""Per-agent value networks and the actor, each applied to all agents at once ([..., N, *])."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from omiga.nets import policies
+from omiga.nets.layers import AgentMLP
+
+
+class LocalQ(nn.Module):
+    """Q_i(o_i, a_i) -> [..., N]. Continuous: the action is an input. Discrete: one output per action,
+    read at ``actions`` (or all K values returned when ``actions`` is None)."""
+
+    hidden: Sequence[int]
+    num_agents: int
+    num_actions: int
+    discrete: bool
+    shared: bool = True
+    compute_dtype: str = "float32"
+
+    @nn.compact
+    def __call__(self, obs: jnp.ndarray, actions: jnp.ndarray | None) -> jnp.ndarray:
+        if not self.discrete:
+            x = jnp.concatenate([obs, actions], axis=-1)
+            return AgentMLP(self.hidden, 1, self.num_agents, self.shared, self.compute_dtype)(x)[..., 0]
+        q_all = AgentMLP(self.hidden, self.num_actions, self.num_agents, self.shared, self.compute_dtype)(obs)
+        if actions is None:
+            return q_all
+        return jnp.take_along_axis(q_all, actions[..., None].astype(jnp.int32), axis=-1)[..., 0]
+
+
+class LocalV(nn.Module):
+    """V_i(o_i) -> [..., N]."""
+
+    hidden: Sequence[int]
+    num_agents: int
+    shared: bool = True
+    compute_dtype: str = "float32"
+
+    @nn.compact
+    def __call__(self, obs: jnp.ndarray) -> jnp.ndarray:
+        return AgentMLP(self.hidden, 1, self.num_agents, self.shared, self.compute_dtype)(obs)[..., 0]
+
+
+class Actor(nn.Module):
+    """pi_i(a_i | o_i): tanh-Gaussian parameters [..., N, 2A] or categorical logits [..., N, K]."""
+
+    hidden: Sequence[int]
+    num_agents: int
+    action_dim: int
+    discrete: bool
+    shared: bool = True
+    compute_dtype: str = "float32"
+
+    @nn.compact
+    def __call__(self, obs: jnp.ndarray) -> jnp.ndarray:
+        width = self.action_dim if self.discrete else 2 * self.action_dim
+        return AgentMLP(self.hidden, width, self.num_agents, self.shared, self.compute_dtype)(obs)
+
+
+def actor_log_prob(discrete: bool, out: jnp.ndarray, actions: jnp.ndarray, avail: jnp.ndarray | None,
+                   action_mask: jnp.ndarray) -> jnp.ndarray:
+    """log pi_i(a_i | o_i) [..., N] from the actor's output."""
+    if discrete:
+        return policies.categorical_log_prob(out, avail, actions)
+    mean, log_std = policies.split_gaussian_head(out)
+    return policies.tanh_gaussian_log_prob(mean, log_std, actions, action_mask)
+
+
+def actor_action(discrete: bool, out: jnp.ndarray, avail: jnp.ndarray | None, action_mask: jnp.ndarray,
+                 key: jax.Array, deterministic: bool) -> jnp.ndarray:
+    """Greedy / tanh(mean) when ``deterministic``, else a sample."""
+    if discrete:
+        return policies.categorical_mode(out, avail) if deterministic else policies.categorical_sample(key, out, avail)
+    mean, log_std = policies.split_gaussian_head(out)
+    if deterministic:
+        return policies.tanh_gaussian_mode(mean, action_mask)
+    return policies.tanh_gaussian_sample(key, mean, log_std, action_mask)

@@ -1,0 +1,66 @@
+"""Policy distributions over per-agent actions: tanh-Gaussian (continuous) and masked categorical (discrete).
+
+Both work on ``[..., N, *]`` arrays; padded action dimensions (agents with fewer actions than the
+widest) are excluded through ``action_mask [N, A]``.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+MEAN_LIMIT = 9.0
+ACTION_EPS = 1e-7  # data actions are clamped to +-(1 - eps) before atanh, as in the paper's code
+_LOG_2PI = jnp.log(2.0 * jnp.pi)
+UNAVAILABLE_LOGIT = -1e9
+
+
+def split_gaussian_head(raw: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Network output [..., 2A] -> clamped (mean, log_std), each [..., A]."""
+    mean, log_std = jnp.split(raw, 2, axis=-1)
+    return jnp.clip(mean, -MEAN_LIMIT, MEAN_LIMIT), jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
+
+
+def tanh_gaussian_log_prob(mean: jnp.ndarray, log_std: jnp.ndarray, action: jnp.ndarray,
+                           action_mask: jnp.ndarray) -> jnp.ndarray:
+    """log pi(a | o) of a = tanh(u), u ~ N(mean, std), summed over valid action dims -> [..., N].
+
+    log pi(a) = log N(atanh(a); mean, std) - log(1 - a^2)   (change of variables through tanh).
+    """
+    a = jnp.clip(action, -1.0 + ACTION_EPS, 1.0 - ACTION_EPS)
+    u = jnp.arctanh(a)
+    gaussian = -0.5 * (((u - mean) / jnp.exp(log_std)) ** 2 + 2.0 * log_std + _LOG_2PI)
+    jacobian = jnp.log(1.0 - a**2 + 1e-6)
+    return jnp.sum((gaussian - jacobian) * action_mask, axis=-1)
+
+
+def tanh_gaussian_sample(key: jax.Array, mean: jnp.ndarray, log_std: jnp.ndarray, action_mask: jnp.ndarray) -> jnp.ndarray:
+    """a = tanh(mean + std * eps); padded dims are zero."""
+    u = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
+    return jnp.tanh(u) * action_mask
+
+
+def tanh_gaussian_mode(mean: jnp.ndarray, action_mask: jnp.ndarray) -> jnp.ndarray:
+    """The deterministic evaluation action tanh(mean)."""
+    return jnp.tanh(mean) * action_mask
+
+
+def masked_logits(logits: jnp.ndarray, avail: jnp.ndarray | None) -> jnp.ndarray:
+    """Unavailable actions get a logit of -1e9 so they are never chosen and carry no probability."""
+    return logits if avail is None else jnp.where(avail, logits, UNAVAILABLE_LOGIT)
+
+
+def categorical_log_prob(logits: jnp.ndarray, avail: jnp.ndarray | None, action: jnp.ndarray) -> jnp.ndarray:
+    """log pi(a | o) over available actions only -> [..., N]."""
+    log_probs = jax.nn.log_softmax(masked_logits(logits, avail), axis=-1)
+    return jnp.take_along_axis(log_probs, action[..., None].astype(jnp.int32), axis=-1)[..., 0]
+
+
+def categorical_sample(key: jax.Array, logits: jnp.ndarray, avail: jnp.ndarray | None) -> jnp.ndarray:
+    return jax.random.categorical(key, masked_logits(logits, avail), axis=-1)
+
+
+def categorical_mode(logits: jnp.ndarray, avail: jnp.ndarray | None) -> jnp.ndarray:
+    """Greedy action among the available ones."""
+    return jnp.argmax(masked_logits(logits, avail), axis=-1)

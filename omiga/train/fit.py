@@ -1,0 +1,196 @@
+"""The fit loop: compiled chunks of updates for all seeds, periodic evaluation, logs and checkpoints.
+
+``fit`` is algorithm-agnostic: it needs only the :class:`~omiga.algos.base.Learner` interface. Between
+two compiled chunks it evaluates (every ``eval_every`` steps and at the end), logs (every ``log_every``)
+and checkpoints atomically (every ``checkpoint_every`` and at the end). ``resume=True`` restarts from
+the run folder's checkpoint and reproduces the uninterrupted run exactly (same seed -> same numbers).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+from tqdm.auto import tqdm
+
+from omiga.algos.base import Learner
+from omiga.data.format import MultiAgentDataset
+from omiga.errors import OmigaInputError
+from omiga.train.checkpoint import read_checkpoint, restore_state, save_checkpoint
+from omiga.train.evaluate import Evaluator
+from omiga.train.logger import RunLogger
+from omiga.train.loop import init_states, make_train_chunk, seed_keys
+from omiga.train.sampler import to_device
+
+CHECKPOINT_NAME = "checkpoint.msgpack"
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """How a learner is trained (the algorithm's own hyperparameters live in its config).
+
+    Attributes:
+        steps: gradient steps per seed (paper: 1e6).
+        batch_size: transitions per minibatch (paper: 128).
+        seeds: seeds trained together as a batch dimension (paper: 5 seeds).
+        obs_mode: learner inputs, ``"global"`` (the paper's view) or ``"local"`` (agent_obsk view).
+        eval_every: gradient steps between evaluations (0: only the final one).
+        eval_episodes: episodes per seed and evaluation (paper: 32).
+        log_every: gradient steps between metric rows; also the largest number of updates per dispatch.
+        checkpoint_every: gradient steps between checkpoints (and one at the end).
+        out_dir: run folder for logs, checkpoints and results.
+        tensorboard: write TensorBoard event files.
+        progress: show a progress bar with iterations/s.
+    """
+
+    steps: int = 1_000_000
+    batch_size: int = 128
+    seeds: tuple[int, ...] = (0,)
+    obs_mode: str = "global"
+    eval_every: int = 5000
+    eval_episodes: int = 32
+    log_every: int = 1000
+    checkpoint_every: int = 50_000
+    out_dir: str = "runs/omiga"
+    tensorboard: bool = True
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "batch_size", "log_every", "checkpoint_every", "eval_episodes"):
+            if getattr(self, name) <= 0:
+                raise OmigaInputError(f"--{name.replace('_', '-')}", f"must be > 0, got {getattr(self, name)}")
+        if self.eval_every < 0:
+            raise OmigaInputError("--eval-every", f"must be >= 0, got {self.eval_every}")
+        if not self.seeds or len(set(self.seeds)) != len(self.seeds):
+            raise OmigaInputError("--seeds", f"need distinct seeds, got {list(self.seeds)}")
+
+    def chunk_size(self) -> int:
+        """Updates per dispatch: every log, evaluation and checkpoint step falls on a chunk boundary."""
+        sizes = [self.steps, self.log_every, self.checkpoint_every] + ([self.eval_every] if self.eval_every else [])
+        return math.gcd(*sizes)
+
+
+@dataclass
+class FitResult:
+    """What a finished run returns; the same figures are in ``out_dir/results.json``."""
+
+    step: int
+    final_returns: np.ndarray | None        # [S, episodes] of the final evaluation
+    history: list[dict[str, Any]] = field(default_factory=list)
+    steps_per_second: float = 0.0
+    out_dir: Path = Path(".")
+    state: Any = None
+
+
+def _history_entry(step: int, returns: np.ndarray, score_fn: Callable[[np.ndarray], np.ndarray] | None) -> dict[str, Any]:
+    entry: dict[str, Any] = {"step": step, "return_mean": returns.mean(axis=1).tolist(),
+                             "return_std": returns.std(axis=1).tolist()}
+    if score_fn is not None:
+        entry["normalised_score"] = score_fn(returns).mean(axis=1).tolist()
+    return entry
+
+
+def _check_resumable(saved: dict[str, Any], run: dict[str, Any], where: Path) -> None:
+    for key in ("algo", "algo_config", "learner_spec", "dataset_checksum"):
+        if saved.get(key) != run.get(key):
+            raise OmigaInputError(where, f"cannot resume: '{key}' differs from the checkpoint's run")
+    for key in ("batch_size", "seeds", "obs_mode"):
+        if saved["train"][key] != run["train"][key]:
+            raise OmigaInputError(where, f"cannot resume: train setting '{key}' differs from the checkpoint's run")
+
+
+def fit(learner: Learner, dataset: MultiAgentDataset, config: TrainConfig, evaluator: Evaluator | None = None,
+        resume: bool = False, run_info: dict[str, Any] | None = None,
+        score_fn: Callable[[np.ndarray], np.ndarray] | None = None) -> FitResult:
+    """Train ``learner`` on ``dataset`` for ``config.steps`` steps per seed.
+
+    Args:
+        learner: any algorithm on the learner interface.
+        dataset: the offline data (read in ``config.obs_mode``).
+        config: training schedule, seeds, logging and run folder.
+        evaluator: evaluates the policies in the real environment (None: no evaluation).
+        resume: continue from ``out_dir``'s checkpoint (logs after it are replaced).
+        run_info: extra JSON-serialisable description stored with the run (dataset path, env, algo name).
+        score_fn: maps returns to normalised scores for logging.
+    """
+    out_dir = Path(config.out_dir)
+    checkpoint_path = out_dir / CHECKPOINT_NAME
+    data = to_device(dataset, config.obs_mode)
+    run = {"algo": getattr(learner, "registry_name", learner.name),
+           "algo_config": json_ready(dataclasses.asdict(learner.config)),
+           "learner_spec": json_ready(dataclasses.asdict(learner.spec)),
+           "train": json_ready(dataclasses.asdict(config)), **(run_info or {})}
+    init_keys, train_keys = seed_keys(config.seeds)
+    states = init_states(learner, init_keys)
+    step, history = 0, []
+    if resume:
+        if not checkpoint_path.exists():
+            raise OmigaInputError(checkpoint_path, "cannot resume: no checkpoint in the run folder")
+        saved = read_checkpoint(checkpoint_path)
+        _check_resumable(saved["run"], run, checkpoint_path)
+        states = restore_state(states, saved["learner_state"], checkpoint_path)
+        train_keys = jax.numpy.asarray(saved["train_keys"])
+        step, history = int(saved["step"]), saved["history"]
+        if step > config.steps:
+            raise OmigaInputError("--steps", f"checkpoint is at step {step}, beyond the requested {config.steps}")
+    elif checkpoint_path.exists():
+        raise OmigaInputError(out_dir, "run folder already holds a checkpoint: pass --resume to continue it or choose another --out")
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    logger = RunLogger(out_dir, list(config.seeds), resume_step=step if resume else None, tensorboard=config.tensorboard)
+    chunk = config.chunk_size()
+    train_chunk = make_train_chunk(learner, config.batch_size, chunk)
+    final_returns = None
+    bar = tqdm(total=config.steps, initial=step, unit="it", disable=not config.progress, dynamic_ncols=True)
+    started, start_step = time.perf_counter(), step
+    train_seconds, since_log, steps_since_log = 0.0, 0.0, 0
+    try:
+        while step < config.steps:
+            tick = time.perf_counter()
+            states, train_keys, metrics = train_chunk(states, train_keys, data)
+            metrics = jax.device_get(metrics)  # waits for the chunk, so the timing below is the training alone
+            elapsed = time.perf_counter() - tick
+            train_seconds, since_log, steps_since_log = train_seconds + elapsed, since_log + elapsed, steps_since_log + chunk
+            step += chunk
+            bar.update(chunk)
+            if step % config.log_every == 0 or step == config.steps:
+                logger.log_metrics(step, metrics, steps_since_log / max(since_log, 1e-9))
+                since_log, steps_since_log = 0.0, 0
+            is_last = step == config.steps
+            if evaluator is not None and ((config.eval_every and step % config.eval_every == 0) or is_last):
+                returns = evaluator.evaluate(learner, jax.vmap(learner.policy_params)(states)).returns
+                entry = _history_entry(step, returns, score_fn)
+                history.append(entry)
+                logger.log_evaluation(step, returns, None if score_fn is None else score_fn(returns))
+                bar.set_postfix(ret=f"{np.mean(returns):.1f}")
+                if is_last:
+                    final_returns = returns
+            if step % config.checkpoint_every == 0 or is_last:
+                save_checkpoint(checkpoint_path, run, step, states, train_keys, history)
+    finally:
+        bar.close()
+        logger.close()
+    rate = (step - start_step) / train_seconds if train_seconds > 0 else 0.0
+    summary = {"run": run, "step": step, "steps_per_second": rate, "train_seconds": train_seconds,
+               "wall_seconds": time.perf_counter() - started, "history": history}
+    if final_returns is not None:
+        summary["final"] = _history_entry(step, final_returns, score_fn)
+    logger.write_summary(summary)
+    return FitResult(step=step, final_returns=final_returns, history=history, steps_per_second=rate,
+                     out_dir=out_dir, state=states)
+
+
+def json_ready(value: Any) -> Any:
+    """Tuples -> lists, recursively, so a config compares equal to its JSON round trip."""
+    if isinstance(value, dict):
+        return {k: json_ready(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_ready(v) for v in value]
+    return value

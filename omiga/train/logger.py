@@ -1,0 +1,87 @@
+"""Run logs: CSV of training metrics and evaluations, a JSON summary, and TensorBoard event files.
+
+On ``--resume`` rows logged after the checkpoint's step are dropped (they will be produced again) and
+TensorBoard purges its events past that step, so a resumed run's logs read as one uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tensorboardX import SummaryWriter
+
+from omiga.train.checkpoint import write_atomic
+
+
+def _truncate_csv(path: Path, last_step: int) -> None:
+    if not path.exists():
+        return
+    with path.open(newline="") as f:
+        rows = list(csv.reader(f))
+    if not rows:
+        return
+    kept = [rows[0]] + [row for row in rows[1:] if row and int(row[0]) <= last_step]
+    buffer = io.StringIO()
+    csv.writer(buffer).writerows(kept)
+    write_atomic(path, buffer.getvalue().encode())
+
+
+class RunLogger:
+    """Writes ``metrics.csv`` (step, seed, metric...), ``evaluations.csv`` and ``tb/seed_<s>/`` under ``out_dir``."""
+
+    def __init__(self, out_dir: str | Path, seeds: list[int], resume_step: int | None = None, tensorboard: bool = True):
+        self.out_dir = Path(out_dir)
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self.seeds = list(seeds)
+        self.metrics_path = self.out_dir / "metrics.csv"
+        self.eval_path = self.out_dir / "evaluations.csv"
+        if resume_step is None:
+            for path in (self.metrics_path, self.eval_path):
+                path.unlink(missing_ok=True)
+        else:
+            _truncate_csv(self.metrics_path, resume_step)
+            _truncate_csv(self.eval_path, resume_step)
+        self.writers = ([SummaryWriter(str(self.out_dir / "tb" / f"seed_{s}"), purge_step=resume_step) for s in self.seeds]
+                        if tensorboard else [])
+
+    def _append(self, path: Path, header: list[str], rows: list[list[Any]]) -> None:
+        new = not path.exists()
+        with path.open("a", newline="") as f:
+            writer = csv.writer(f)
+            if new:
+                writer.writerow(header)
+            writer.writerows(rows)
+
+    def log_metrics(self, step: int, metrics: dict[str, np.ndarray], steps_per_second: float) -> None:
+        names = sorted(metrics)
+        rows = [[step, seed] + [float(metrics[n][i]) for n in names] + [steps_per_second] for i, seed in enumerate(self.seeds)]
+        self._append(self.metrics_path, ["step", "seed", *names, "steps_per_second"], rows)
+        for i, writer in enumerate(self.writers):
+            for n in names:
+                writer.add_scalar(f"train/{n}", float(metrics[n][i]), step)
+            writer.add_scalar("train/steps_per_second", steps_per_second, step)
+
+    def log_evaluation(self, step: int, returns: np.ndarray, normalised: np.ndarray | None) -> None:
+        rows = []
+        for i, seed in enumerate(self.seeds):
+            score = "" if normalised is None else float(normalised[i].mean())
+            rows.append([step, seed, float(returns[i].mean()), float(returns[i].std()), float(returns[i].min()),
+                         float(returns[i].max()), score])
+            if self.writers:
+                self.writers[i].add_scalar("eval/return_mean", float(returns[i].mean()), step)
+                if normalised is not None:
+                    self.writers[i].add_scalar("eval/normalised_score", float(normalised[i].mean()), step)
+        self._append(self.eval_path, ["step", "seed", "return_mean", "return_std", "return_min", "return_max",
+                                      "normalised_score"], rows)
+
+    def write_summary(self, summary: dict[str, Any]) -> None:
+        write_atomic(self.out_dir / "results.json", json.dumps(summary, indent=2).encode())
+
+    def close(self) -> None:
+        for writer in self.writers:
+            writer.close()

@@ -1,0 +1,132 @@
+"""One-call training and evaluation, as the CLI uses them.
+
+    from omiga.train import TrainConfig, train
+    result = train("hopper-3x1-medium-lite", algo="omiga", config=TrainConfig(steps=20_000, seeds=(0, 1)), alpha=10.0)
+
+``train`` resolves the dataset (a file, or a registry name built on first use), checks it against its
+environment, builds the learner and the evaluator, and runs :func:`omiga.train.fit.fit`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+from omiga.algos import make_learner
+from omiga.algos.base import LearnerSpec
+from omiga.data.format import DatasetMetadata, MultiAgentDataset, load_dataset
+from omiga.envs import EnvSpec, make_vec_env
+from omiga.errors import OmigaInputError
+from omiga.train.checkpoint import read_checkpoint, restore_state
+from omiga.train.evaluate import EvaluationResult, Evaluator
+from omiga.train.fit import CHECKPOINT_NAME, FitResult, TrainConfig, fit
+from omiga.train.loop import init_states, seed_keys
+from omiga.train.sampler import learner_spec
+
+
+def resolve_dataset_path(name_or_path: str | Path) -> Path:
+    """A dataset file path: an existing file, or a registry dataset (built on first use)."""
+    try:
+        from omiga.data.registry import resolve_dataset
+    except ModuleNotFoundError as error:
+        if error.name != "omiga.data.registry":
+            raise
+        return Path(name_or_path)
+    return Path(resolve_dataset(name_or_path))
+
+
+def open_dataset(name_or_path: str | Path) -> tuple[MultiAgentDataset, Path]:
+    path = resolve_dataset_path(name_or_path)
+    return load_dataset(path), path
+
+
+def env_factory(metadata: DatasetMetadata) -> Callable[[int], Any]:
+    """Makes E copies of the dataset's environment."""
+    return lambda num_envs: make_vec_env(metadata.env, metadata.scenario, metadata.agent_conf, num_envs,
+                                         metadata.agent_obsk, metadata.episode_limit)
+
+
+def check_matches_env(dataset: MultiAgentDataset, spec: EnvSpec, where: str) -> None:
+    """The dataset's agents and sizes must be those of the environment it will be evaluated in."""
+    got = (dataset.num_agents, int(dataset.state.shape[1]), tuple(int(x) for x in dataset.action_sizes))
+    want = (spec.num_agents, spec.state_dim, spec.action_sizes)
+    if got != want:
+        raise OmigaInputError(where, f"dataset has {got[0]} agents, state size {got[1]}, action sizes {list(got[2])}, "
+                                     f"but {spec.name} has {want[0]} agents, state size {want[1]}, action sizes {list(want[2])}")
+    if dataset.metadata.obs_mode == "local":
+        sizes = tuple(int(x) for x in dataset.obs_sizes)
+        if sizes != spec.obs_sizes:
+            raise OmigaInputError(where, f"dataset's local observation sizes {list(sizes)} differ from {spec.name}'s {list(spec.obs_sizes)}")
+
+
+def score_function(metadata: DatasetMetadata) -> Callable[[np.ndarray], np.ndarray] | None:
+    """Normalised score 100 (R - R_random) / (R_expert - R_random) where the registry knows the task."""
+    try:
+        from omiga.data.registry import normalised_score
+    except (ModuleNotFoundError, ImportError):
+        return None
+    task = f"{metadata.scenario}-{metadata.agent_conf}" if metadata.agent_conf else metadata.scenario
+    try:
+        normalised_score(task, 0.0)
+    except (KeyError, OmigaInputError):
+        return None
+    return lambda returns: np.vectorize(lambda r: normalised_score(task, float(r)))(returns)
+
+
+def train(dataset: str | Path | MultiAgentDataset, algo: str = "omiga", config: TrainConfig = TrainConfig(),
+          evaluate: bool = True, resume: bool = False, **algo_overrides: Any) -> FitResult:
+    """Train ``algo`` on ``dataset`` (file path, registry name or dataset object); returns the fit result."""
+    if isinstance(dataset, MultiAgentDataset):
+        data, path = dataset, None
+    else:
+        data, path = open_dataset(dataset)
+    where = str(path) if path else "dataset"
+    learner = make_learner(algo, learner_spec(data, config.obs_mode), **algo_overrides)
+    evaluator = None
+    make_env = env_factory(data.metadata)
+    if evaluate:
+        probe = make_env(1)
+        check_matches_env(data, probe.spec, where)
+        probe.close()
+        evaluator = Evaluator(make_env, config.obs_mode, config.eval_episodes)
+    run_info = {"dataset": str(path) if path else None, "dataset_checksum": data.checksum(),
+                "dataset_metadata": dataclasses.asdict(data.metadata),
+                "behaviour_return": data.return_stats()}
+    try:
+        return fit(learner, data, config, evaluator, resume=resume, run_info=run_info,
+                   score_fn=score_function(data.metadata))
+    finally:
+        if evaluator is not None:
+            evaluator.close()
+
+
+def load_policy(checkpoint: str | Path) -> tuple[Any, Any, dict[str, Any]]:
+    """(learner, per-seed policy params, run description) from a checkpoint file or run folder."""
+    path = Path(checkpoint)
+    if path.is_dir():
+        path = path / CHECKPOINT_NAME
+    saved = read_checkpoint(path)
+    run = saved["run"]
+    spec_fields = dict(run["learner_spec"])
+    spec_fields["action_sizes"] = tuple(spec_fields["action_sizes"])
+    overrides = {k: tuple(v) if isinstance(v, list) else v for k, v in run["algo_config"].items()}
+    learner = make_learner(run["algo"], LearnerSpec(**spec_fields), **overrides)
+    init_keys, _ = seed_keys(run["train"]["seeds"])
+    states = restore_state(init_states(learner, init_keys), saved["learner_state"], path)
+    return learner, jax.vmap(learner.policy_params)(states), {**run, "step": saved["step"], "history": saved["history"]}
+
+
+def evaluate_checkpoint(checkpoint: str | Path, episodes: int = 32, env_seed: int = 10_000) -> tuple[EvaluationResult, dict[str, Any]]:
+    """Re-run a saved policy in its environment: deterministic actions, ``episodes`` per seed."""
+    learner, params, run = load_policy(checkpoint)
+    metadata = DatasetMetadata(**run["dataset_metadata"])
+    evaluator = Evaluator(env_factory(metadata), run["train"]["obs_mode"], episodes, env_seed)
+    try:
+        return evaluator.evaluate(learner, params), run
+    finally:
+        evaluator.close()
