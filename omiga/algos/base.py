@@ -101,7 +101,7 @@ def apply_gradients(optimiser: optax.GradientTransformation, params: Params, opt
                     grads: Params) -> tuple[Params, Any, jnp.ndarray]:
     """One optimiser step; also returns the (pre-clip) gradient norm for logging."""
     updates, opt_state = optimiser.update(grads, opt_state, params)
-    return optax.apply_updates(params, updates), opt_state, optax.global_norm(grads)
+    return optax.apply_updates(params, updates), opt_state, optax.tree.norm(grads)
 
 
 def config_replace(config: Any, **overrides: Any) -> Any:

@@ -1,0 +1,184 @@
+"""OMIGA's equations, its update, and recovery of the optimal joint action from poor data."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from omiga.algos import LearnerSpec, make_learner
+from omiga.algos.base import Batch
+from omiga.algos.omiga import policy_weights, td_target, v_objective, weighted_log_likelihood
+from omiga.data.format import DatasetMetadata, MultiAgentDataset
+from omiga.nets.mixer import mix
+from omiga.nets.policies import tanh_gaussian_log_prob
+from omiga.train.fit import TrainConfig, fit
+
+
+def test_v_objective_minimiser_self_normalises():
+    """argmin_V E[exp(w (Q - V)/alpha) + w V / alpha] satisfies E_mu[exp(w (Q - V)/alpha)] = 1."""
+    rng = np.random.default_rng(0)
+    states, samples, alpha = 6, 400, 2.0
+    q = jnp.asarray(rng.normal(size=(states, samples)) * 1.5 + rng.normal(size=(states, 1)))
+    w = jnp.asarray(rng.uniform(0.3, 2.0, size=(states, 1)))
+    v = jnp.zeros((states, 1))
+    opt = optax.adam(0.05)
+    opt_state = opt.init(v)
+    loss = jax.jit(jax.value_and_grad(lambda v: sum(v_objective(w[s], q[s], v[s], alpha) for s in range(states))))
+    for _ in range(3000):
+        _, grad = loss(v)
+        update, opt_state = opt.update(grad, opt_state)
+        v = v + update
+    normaliser = jnp.mean(jnp.exp(w * (q - v) / alpha), axis=1)
+    np.testing.assert_allclose(np.asarray(normaliser), 1.0, atol=2e-3)
+    closed_form = alpha / w[:, 0] * jnp.log(jnp.mean(jnp.exp(w * q / alpha), axis=1))
+    np.testing.assert_allclose(np.asarray(v[:, 0]), np.asarray(closed_form), atol=5e-3)
+
+
+def test_equations_on_a_hand_computed_example():
+    w = jnp.array([[1.0, 2.0]])
+    q = jnp.array([[3.0, 1.0]])
+    v = jnp.array([[1.0, 2.0]])
+    alpha = 2.0
+    # z = w (q - v) / alpha = [1, -1]; m = max(1, -1) = 1
+    expected_v = np.mean([np.exp(1 - 1) + np.exp(-1) * 1 * 1 / 2, np.exp(-1 - 1) + np.exp(-1) * 2 * 2 / 2])
+    assert float(v_objective(w, q, v, alpha)) == pytest.approx(expected_v, rel=1e-6)
+    np.testing.assert_allclose(np.asarray(policy_weights(w, q, v, alpha)), [[np.e, np.exp(-1)]], rtol=1e-6)
+    # exponents beyond +-10 are clipped
+    np.testing.assert_allclose(np.asarray(policy_weights(w, q + 100, v, alpha)), [[np.exp(10), np.exp(10)]], rtol=1e-6)
+    assert float(td_target(jnp.array(1.0), jnp.array(0.0), 0.9, jnp.array(5.0))) == pytest.approx(5.5)
+    assert float(td_target(jnp.array(1.0), jnp.array(1.0), 0.9, jnp.array(5.0))) == pytest.approx(1.0)
+    assert float(mix(w, q, jnp.array([0.5]))[0]) == pytest.approx(1 * 3 + 2 * 1 + 0.5)
+    assert float(weighted_log_likelihood(jnp.array([2.0, 1.0]), jnp.array([-1.0, -3.0]))) == pytest.approx(2.5)
+
+
+def test_tanh_gaussian_log_prob_matches_change_of_variables():
+    mean, log_std, a = 0.3, np.log(0.7), 0.5
+    u = np.arctanh(a)
+    gaussian = -0.5 * ((u - mean) / 0.7) ** 2 - np.log(0.7) - 0.5 * np.log(2 * np.pi)
+    expected = gaussian - np.log(1 - a**2 + 1e-6)
+    got = tanh_gaussian_log_prob(jnp.array([[mean]]), jnp.array([[log_std]]), jnp.array([[a]]), jnp.ones((1, 1)))
+    assert float(got[0]) == pytest.approx(expected, rel=1e-5)
+
+
+def _random_batch(spec: LearnerSpec, batch: int, seed: int) -> Batch:
+    rng = np.random.default_rng(seed)
+    n, d = spec.num_agents, spec.obs_dim
+    f = lambda *shape: jnp.asarray(rng.normal(size=shape), jnp.float32)
+    return Batch(obs=f(batch, n, d), state=f(batch, spec.state_dim), actions=jnp.tanh(f(batch, n, spec.action_dim)),
+                 reward=f(batch), terminal=jnp.asarray(rng.random(batch) < 0.2, jnp.float32),
+                 next_obs=f(batch, n, d), next_state=f(batch, spec.state_dim))
+
+
+@pytest.mark.parametrize("algo", ["omiga", "omiga-w/o-w", "omiga-local-w"])
+@pytest.mark.parametrize("shared", [True, False])
+def test_update_reports_the_losses_it_minimises(algo, shared):
+    """The update's q_loss / v_loss / policy_loss equal the losses recomputed from the networks by hand."""
+    spec = LearnerSpec(num_agents=3, obs_dim=5, state_dim=4, action_sizes=(1, 2, 2), discrete=False)
+    learner = make_learner(algo, spec, hidden=(16, 16), mixer_hidden=8, alpha=3.0, shared_params=shared)
+    state = learner.init(jax.random.PRNGKey(0))
+    batch = _random_batch(spec, 32, seed=1)
+    new_state, metrics = jax.jit(learner.update)(state, batch, jax.random.PRNGKey(1))
+
+    p, t = state.params, state.target
+    q_t = learner.q_net.apply(t["q"], batch.obs, batch.actions)
+    w_t, _ = learner.mixer.apply(t["mixer"], batch.state, batch.obs)
+    w_reg = jnp.ones_like(w_t) if algo == "omiga-w/o-w" else w_t
+    w_next, b_next = learner.mixer.apply(t["mixer"], batch.next_state, batch.next_obs)
+    y = batch.reward + 0.99 * (1 - batch.terminal) * (jnp.sum(w_next * learner.v_net.apply(t["v"], batch.next_obs), -1) + b_next)
+    w, b = learner.mixer.apply(p["mixer"], batch.state, batch.obs)
+    q_tot = jnp.sum(w * learner.q_net.apply(p["q"], batch.obs, batch.actions), -1) + b
+    v = learner.v_net.apply(p["v"], batch.obs)
+    z = np.clip(np.asarray(w_reg * (q_t - v) / 3.0), -10, 10)
+    m = max(z.max(), -1.0)
+    expected_v_loss = np.mean(np.exp(z - m) + np.exp(-m) * np.asarray(w_reg * v) / 3.0)
+    out = learner.actor.apply(p["policy"], batch.obs)
+    mean, log_std = np.split(np.asarray(out), 2, axis=-1)
+    log_prob = tanh_gaussian_log_prob(jnp.clip(jnp.asarray(mean), -9, 9), jnp.clip(jnp.asarray(log_std), -5, 2),
+                                      batch.actions, jnp.asarray(spec.action_mask()))
+    expected_pi_loss = -np.mean(np.exp(z) * np.asarray(log_prob))
+
+    assert float(metrics["q_loss"]) == pytest.approx(float(jnp.mean((y - q_tot) ** 2)), rel=1e-4)
+    assert float(metrics["v_loss"]) == pytest.approx(float(expected_v_loss), rel=1e-4)
+    assert float(metrics["policy_loss"]) == pytest.approx(float(expected_pi_loss), rel=1e-4)
+    assert int(new_state.step) == 1
+    # targets moved by exactly tau towards the new online parameters
+    leaf = lambda tree: jax.tree_util.tree_leaves(tree)[0]
+    np.testing.assert_allclose(np.asarray(leaf(new_state.target["v"])),
+                               np.asarray(0.995 * leaf(t["v"]) + 0.005 * leaf(new_state.params["v"])), rtol=1e-5, atol=1e-7)
+
+
+@pytest.mark.parametrize("weighting", ["global", "local"])
+def test_mixer_weights_are_non_negative(weighting):
+    spec = LearnerSpec(num_agents=4, obs_dim=6, state_dim=9, action_sizes=(2,) * 4, discrete=False)
+    learner = make_learner("omiga", spec, hidden=(16,), mixer_hidden=8, weighting=weighting, q_lr=0.05)
+    state = learner.init(jax.random.PRNGKey(3))
+    update = jax.jit(learner.update)
+    for i in range(20):  # large steps push the heads' raw outputs to both signs
+        state, _ = update(state, _random_batch(spec, 64, seed=i), jax.random.PRNGKey(i))
+    batch = _random_batch(spec, 512, seed=99)
+    w, _ = learner.mixer.apply(state.params["mixer"], batch.state * 10, batch.obs * 10)
+    assert w.shape == (512, 4)
+    assert bool(jnp.all(w >= 0))
+
+
+def _one_step_game(actions: np.ndarray, reward: np.ndarray, num_actions: int | None, avail: np.ndarray | None) -> MultiAgentDataset:
+    """Each transition is a whole episode from one fixed state: a repeated cooperative matrix game."""
+    T, N = actions.shape[:2]
+    obs = np.ones((T, N, 2), np.float32)
+    return MultiAgentDataset(
+        state=np.ones((T, 3), np.float32), obs=obs, actions=actions, reward=reward.astype(np.float32),
+        terminal=np.ones(T, bool), truncated=np.zeros(T, bool), episode_lengths=np.ones(T, np.int64),
+        final_state=np.ones((T, 3), np.float32), final_obs=obs.copy(), obs_sizes=np.full(N, 2),
+        action_sizes=np.full(N, num_actions if num_actions else actions.shape[2]),
+        metadata=DatasetMetadata(env="game", scenario="matrix", obs_mode="local", episode_limit=1),
+        avail=avail, final_avail=None if avail is None else avail.copy())
+
+
+def test_discrete_game_recovers_the_optimal_joint_action_from_poor_data(tmp_path):
+    """Payoff: 10 for the joint action (2, 3), less elsewhere. The behaviour policy mostly plays (0, 0) and
+    never agent 0's unavailable action 1 (which would pay more); OMIGA's greedy policy must pick (2, 3),
+    unlike imitation of the behaviour. (The payoff is one where each agent's optimal action is also its
+    best on average under the behaviour, which a monotone value decomposition can represent.)"""
+    rng = np.random.default_rng(0)
+    K, T = 4, 4000
+    payoff = np.array([[3.0, 1.0, 1.0, 3.0], [20.0, 20.0, 20.0, 20.0], [4.0, 2.0, 3.0, 10.0], [1.0, 0.0, 0.0, 4.0]])
+    avail = np.ones((T, 2, K), bool)
+    avail[:, 0, 1] = False
+    behaviour = np.array([0.7, 0.0, 0.1, 0.2]), np.array([0.7, 0.1, 0.1, 0.1])
+    actions = np.stack([rng.choice(K, size=T, p=behaviour[0]), rng.choice(K, size=T, p=behaviour[1])], axis=1).astype(np.int32)
+    reward = payoff[actions[:, 0], actions[:, 1]] + rng.normal(scale=0.1, size=T)
+    dataset = _one_step_game(actions, reward, K, avail)
+    spec = LearnerSpec(num_agents=2, obs_dim=2, state_dim=3, action_sizes=(K, K), discrete=True)
+    learner = make_learner("omiga", spec, hidden=(32, 32), mixer_hidden=16, alpha=0.25, gamma=0.0)
+    config = TrainConfig(steps=3000, batch_size=128, seeds=(0, 1), obs_mode="local", log_every=1000,
+                         checkpoint_every=3000, out_dir=str(tmp_path / "game"), tensorboard=False, progress=False)
+    result = fit(learner, dataset, config)
+    params = jax.vmap(learner.policy_params)(result.state)
+    obs, mask = jnp.ones((1, 2, 2)), jnp.asarray(avail[:1])
+    for seed in range(2):
+        seed_params = jax.tree_util.tree_map(lambda x: x[seed], params)
+        greedy = np.asarray(learner.act(seed_params, obs, mask, jax.random.PRNGKey(0), True))[0]
+        assert greedy.tolist() == [2, 3]
+    assert [int(np.argmax(p)) for p in behaviour] == [0, 0]  # imitation would play (0, 0)
+
+
+def test_continuous_game_recovers_the_optimal_joint_action(tmp_path):
+    """r = -(a1 + a2 - 0.8)^2 - (a1 - a2)^2, optimum (0.4, 0.4); the behaviour acts around (-0.3, -0.3)."""
+    rng = np.random.default_rng(1)
+    T = 4000
+    actions = np.clip(rng.normal(-0.3, 0.35, size=(T, 2, 1)), -0.99, 0.99).astype(np.float32)
+    a1, a2 = actions[:, 0, 0], actions[:, 1, 0]
+    reward = 10 * (-((a1 + a2 - 0.8) ** 2) - (a1 - a2) ** 2)
+    dataset = _one_step_game(actions, reward, None, None)
+    spec = LearnerSpec(num_agents=2, obs_dim=2, state_dim=3, action_sizes=(1, 1), discrete=False)
+    learner = make_learner("omiga", spec, hidden=(32, 32), mixer_hidden=16, alpha=0.5, gamma=0.0)
+    config = TrainConfig(steps=4000, batch_size=256, seeds=(0,), obs_mode="local", log_every=1000,
+                         checkpoint_every=4000, out_dir=str(tmp_path / "cgame"), tensorboard=False, progress=False)
+    result = fit(learner, dataset, config)
+    params = jax.tree_util.tree_map(lambda x: x[0], jax.vmap(learner.policy_params)(result.state))
+    joint = np.asarray(learner.act(params, jnp.ones((1, 2, 2)), None, jax.random.PRNGKey(0), True))[0, :, 0]
+    np.testing.assert_allclose(joint, [0.4, 0.4], atol=0.12)
+    assert abs(actions.mean() - (-0.3)) < 0.05  # the data's own mean action is far from the optimum
