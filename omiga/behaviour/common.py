@@ -1,0 +1,270 @@
+"""Pieces every behaviour trainer shares: task names, running normalisers, the per-agent Gaussian actor,
+checkpoints (msgpack, atomic writes, no pickle), policy files, and the CSV / TensorBoard / progress logger.
+
+A *policy file* (``*.policy.msgpack``) is what the dataset recipes need: the per-agent actor parameters
+(stacked on a leading agent axis), the observation normaliser and a small JSON header (task, trainer,
+env steps, architecture). It is evaluated in numpy (float64) by :func:`numpy_policy`, so building a dataset
+needs no JAX and gives the same numbers for the same file and seed.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from omiga.errors import OmigaInputError
+
+# ------------------------------------------------------------------------------------------ tasks
+TASKS = {"ant-2x4": ("Ant", "2x4"), "hopper-3x1": ("Hopper", "3x1"), "halfcheetah-6x1": ("HalfCheetah", "6x1")}
+
+
+def parse_task(task: str) -> tuple[str, str]:
+    """``"Hopper-3x1"`` / ``"hopper-3x1"`` -> ``("Hopper", "3x1")``."""
+    key = task.strip().lower()
+    if key in TASKS:
+        return TASKS[key]
+    if "-" in task:
+        scenario, conf = task.rsplit("-", 1)
+        from omiga.envs.mamujoco import SCENARIOS
+
+        for known in SCENARIOS:
+            if known.lower() == scenario.lower():
+                return known, conf
+    raise OmigaInputError("--task", f"unknown task '{task}' (known: Ant-2x4, Hopper-3x1, HalfCheetah-6x1, or <Scenario>-<conf>)")
+
+
+def task_key(scenario: str, agent_conf: str) -> str:
+    return f"{scenario.lower()}-{agent_conf}"
+
+
+# ------------------------------------------------------------------------------ running statistics
+class RunningMeanStd:
+    """Running mean / variance over the leading axis (Chan et al. parallel update), float64."""
+
+    def __init__(self, shape: tuple[int, ...], epsilon: float = 1e-4):
+        self.mean = np.zeros(shape, np.float64)
+        self.var = np.ones(shape, np.float64)
+        self.count = float(epsilon)
+
+    def update(self, x: np.ndarray) -> None:
+        x = np.asarray(x, np.float64).reshape(-1, *self.mean.shape)
+        batch_mean, batch_var, n = x.mean(0), x.var(0), x.shape[0]
+        delta = batch_mean - self.mean
+        total = self.count + n
+        self.mean = self.mean + delta * n / total
+        m2 = self.var * self.count + batch_var * n + delta ** 2 * self.count * n / total
+        self.var = m2 / total
+        self.count = total
+
+    def normalise(self, x: np.ndarray, clip: float = 10.0) -> np.ndarray:
+        return np.clip((x - self.mean) / np.sqrt(self.var + 1e-8), -clip, clip)
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        return {"mean": self.mean, "var": self.var, "count": np.asarray(self.count)}
+
+    def load_state_dict(self, d: dict[str, Any]) -> None:
+        self.mean, self.var, self.count = np.asarray(d["mean"], np.float64), np.asarray(d["var"], np.float64), float(d["count"])
+
+
+# ---------------------------------------------------------------------------------- actor network
+def _orthogonal(rng: np.random.Generator, shape: tuple[int, int], gain: float) -> np.ndarray:
+    rows, cols = shape
+    a = rng.standard_normal((max(rows, cols), min(rows, cols)))
+    q, r = np.linalg.qr(a)
+    q = q * np.sign(np.diag(r))
+    q = q if rows >= cols else q.T
+    return (gain * q[:rows, :cols]).astype(np.float32)
+
+
+def actor_init(seed: int, num_agents: int, obs_dim: int, act_dim: int, hidden: tuple[int, ...], log_std_init: float):
+    """Per-agent MLP actor parameters stacked on a leading agent axis: {layers: [{w, b}], log_std [N, A]}.
+    Orthogonal init (gain sqrt 2, output layer 0.01), made in numpy from ``seed``."""
+    rng = np.random.default_rng(seed)
+    sizes = (obs_dim, *hidden, act_dim)
+    layers = []
+    for i, (fan_in, fan_out) in enumerate(zip(sizes[:-1], sizes[1:])):
+        gain = 0.01 if i == len(sizes) - 2 else np.sqrt(2.0)
+        w = np.stack([_orthogonal(rng, (fan_in, fan_out), gain) for _ in range(num_agents)])
+        layers.append({"w": w, "b": np.zeros((num_agents, fan_out), np.float32)})
+    return {"layers": layers, "log_std": np.full((num_agents, act_dim), log_std_init, np.float32)}
+
+
+def actor_mean(params, obs, activation: str = "tanh"):
+    """Mean action of one agent (``params`` unstacked) or of all agents (stacked params, obs [..., N, O]).
+
+    Works for jax and numpy arrays alike: ``obs @ w`` broadcasts over the leading axes.
+    """
+    xp = np if isinstance(obs, np.ndarray) else __import__("jax.numpy", fromlist=["tanh"])
+    act = {"tanh": xp.tanh, "relu": lambda v: xp.maximum(v, 0)}[activation]
+    x = obs
+    n = len(params["layers"])
+    for i, layer in enumerate(params["layers"]):
+        w, b = layer["w"], layer["b"]
+        if w.ndim == 3:  # stacked over agents: x [..., N, I], w [N, I, O]
+            x = xp.einsum("...ni,nio->...no", x, w) + b
+        else:
+            x = x @ w + b
+        if i < n - 1:
+            x = act(x)
+    return x
+
+
+def obs_pad_mask(obs_sizes, obs_dim: int) -> np.ndarray:
+    """[N, O] bool, True on each agent's real observation entries."""
+    return np.arange(obs_dim)[None, :] < np.asarray(obs_sizes)[:, None]
+
+
+def clean_obs(obs: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Zero the padding of zero-padded local observations (the env adapter may leave it uninitialised)."""
+    return np.where(mask, obs, np.float32(0)).astype(np.float32)
+
+
+# ----------------------------------------------------------------------------- serialisation
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def to_numpy_tree(tree):
+    import jax
+
+    return jax.tree_util.tree_map(lambda x: x if isinstance(x, str) else np.asarray(x), tree)
+
+
+def save_msgpack(path: str | os.PathLike, tree: dict[str, Any]) -> None:
+    """Write a pytree of arrays / scalars / strings with flax's msgpack (no pickle), atomically."""
+    from flax import serialization
+
+    atomic_write_bytes(path, serialization.msgpack_serialize(to_numpy_tree(tree)))
+
+
+def load_msgpack(path: str | os.PathLike) -> dict[str, Any]:
+    from flax import serialization
+
+    path = Path(path)
+    if not path.exists():
+        raise OmigaInputError(path, "no such checkpoint file")
+    try:
+        return serialization.msgpack_restore(path.read_bytes())
+    except Exception as error:  # msgpack raises several unrelated types on damaged input
+        raise OmigaInputError(path, f"unreadable checkpoint ({type(error).__name__}: corrupt or truncated)") from None
+
+
+# ----------------------------------------------------------------------------------- policy files
+@dataclass
+class Policy:
+    """A decentralised Gaussian policy in numpy: stacked per-agent actor parameters + obs normaliser."""
+
+    params: dict[str, Any]
+    obs_mean: np.ndarray   # [N, O]
+    obs_var: np.ndarray    # [N, O]
+    header: dict[str, Any]
+
+    @property
+    def activation(self) -> str:
+        return self.header.get("activation", "tanh")
+
+    def mean_and_std(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """obs [E, N, O] raw local observations -> (mean [E, N, A], std [N, A]), float64."""
+        x = (obs.astype(np.float64) - self.obs_mean) / np.sqrt(self.obs_var + 1e-8)
+        clip = self.header.get("obs_clip", 10.0)
+        if clip is not None:
+            x = np.clip(x, -clip, clip)
+        mean = actor_mean(self.params, x, self.activation)
+        if self.header.get("squash") == "tanh":
+            mean = np.tanh(mean)
+        return mean, np.exp(self.params["log_std"])
+
+    def sample(self, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        mean, std = self.mean_and_std(obs)
+        return mean + std * rng.standard_normal(mean.shape)
+
+
+def save_policy(path: str | os.PathLike, params, obs_rms: RunningMeanStd, header: dict[str, Any]) -> None:
+    save_msgpack(path, {"params": params, "obs_mean": obs_rms.mean, "obs_var": obs_rms.var,
+                        "header": json.dumps(header, sort_keys=True)})
+
+
+def load_policy(path: str | os.PathLike) -> Policy:
+    raw = load_msgpack(path)
+    try:
+        params = raw["params"]
+        raw_layers = params["layers"]
+        if isinstance(raw_layers, dict):
+            raw_layers = [layer for _, layer in sorted(raw_layers.items(), key=lambda kv: int(kv[0]))]
+        layers = [{"w": np.asarray(layer["w"], np.float64), "b": np.asarray(layer["b"], np.float64)} for layer in raw_layers]
+        params64 = {"layers": layers, "log_std": np.asarray(params["log_std"], np.float64)}
+        return Policy(params64, np.asarray(raw["obs_mean"], np.float64), np.asarray(raw["obs_var"], np.float64),
+                      json.loads(raw["header"]))
+    except (KeyError, TypeError, ValueError, AttributeError) as error:
+        raise OmigaInputError(path, f"not an omiga policy file ({type(error).__name__}: {error})") from None
+
+
+# ---------------------------------------------------------------------------------------- logging
+class RunLogger:
+    """Writes metrics to ``progress.csv`` and TensorBoard, and shows a tqdm bar with env-steps/s and returns."""
+
+    def __init__(self, out: Path, total_steps: int, start_step: int = 0, quiet: bool = False):
+        from tensorboardX import SummaryWriter
+        from tqdm import tqdm
+
+        self.out = Path(out)
+        self.csv_path = self.out / "progress.csv"
+        self._fields: list[str] | None = None
+        if self.csv_path.exists():
+            with open(self.csv_path) as f:
+                header = f.readline().strip()
+            self._fields = header.split(",") if header else None
+        self.writer = SummaryWriter(str(self.out / "tb"))
+        self.bar = tqdm(total=total_steps, initial=start_step, unit="step", unit_scale=True, disable=quiet,
+                        dynamic_ncols=True, mininterval=2.0)
+        self._last_step, self._last_time = start_step, time.time()
+
+    def log(self, step: int, metrics: dict[str, float]) -> None:
+        now = time.time()
+        sps = (step - self._last_step) / max(now - self._last_time, 1e-9)
+        self._last_step, self._last_time = step, now
+        row = {"env_steps": step, "env_steps_per_s": round(sps, 1), "time": round(now, 1), **metrics}
+        for k, v in row.items():
+            if k not in ("env_steps", "time") and np.isfinite(v):
+                self.writer.add_scalar(k, v, step)
+        if self._fields is None:
+            self._fields = list(row)
+            with open(self.csv_path, "w", newline="") as f:
+                csv.writer(f).writerow(self._fields)
+        with open(self.csv_path, "a", newline="") as f:
+            csv.writer(f).writerow([row.get(k, "") for k in self._fields])
+        self.bar.n = step
+        ret = metrics.get("return_mean")
+        self.bar.set_postfix({"sps": f"{sps:.0f}", "ret": "-" if ret is None or np.isnan(ret) else f"{ret:.0f}"}, refresh=True)
+
+    def close(self) -> None:
+        self.bar.close()
+        self.writer.close()
+
+
+def configure_single_thread() -> None:
+    """Ask XLA and BLAS to use one thread (call before importing jax); harmless if already set."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_cpu_multi_thread_eigen" not in flags:
+        os.environ["XLA_FLAGS"] = (flags + " --xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1").strip()
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")

@@ -1,0 +1,322 @@
+"""Off-policy cooperative MARL: MATD3 (multi-agent TD3 with a centralised twin critic).
+
+Decentralised deterministic actors ``mu_i(o_i)`` (one tanh-MLP per agent, on its own local observation) and
+a centralised twin critic ``Q_1,2(s, a_1..a_N)`` on the global state and the joint action. TD3's three
+pieces: clipped double-Q targets, target-policy smoothing noise, delayed actor and target updates. The joint
+actor step maximises ``Q_1(s, mu_1(o_1), ..., mu_N(o_N))``. Exploration (and the datasets' "stochastic
+policy") adds Gaussian noise of std ``expl_noise`` to ``mu_i`` before clipping to [-1, 1].
+
+Used where on-policy HAPPO needs too many environment steps on two cores (Ant 2x4). Several gradient
+updates run inside one jitted ``lax.scan``; ``updates_per_step`` sets the update-to-data ratio.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from omiga.behaviour.common import (RunLogger, RunningMeanStd, actor_init, actor_mean, atomic_write_bytes, clean_obs,
+                                    load_msgpack, obs_pad_mask, parse_task, save_msgpack, save_policy, task_key)
+from omiga.errors import OmigaInputError
+
+
+@dataclass
+class MATD3Config:
+    """Hyper-parameters of MATD3.
+
+    Attributes:
+        num_envs: environments stepped together.
+        buffer_size / batch_size: replay capacity and minibatch size.
+        warmup_steps: env steps of uniform random actions before learning starts.
+        updates_per_step: gradient updates per env transition (update-to-data ratio).
+        actor_lr / critic_lr, gamma, tau: Adam learning rates, discount, Polyak rate of the targets.
+        expl_noise: std of the Gaussian exploration noise (also the std of the saved stochastic policy).
+        target_noise / target_noise_clip: TD3 target-policy smoothing.
+        policy_delay: critic updates per actor / target update.
+        actor_hidden / critic_hidden: MLP widths (actor activation ``activation``).
+        compute_dtype: matmul input dtype of the critic ("bfloat16": bf16 matmuls, float32 accumulation).
+        checkpoint_every / policy_every: env steps between full checkpoints and between saved policy files.
+    """
+
+    num_envs: int = 8
+    buffer_size: int = 1_000_000
+    batch_size: int = 256
+    warmup_steps: int = 25_000
+    updates_per_step: float = 0.25
+    actor_lr: float = 1e-3
+    critic_lr: float = 1e-3
+    gamma: float = 0.99
+    tau: float = 0.005
+    expl_noise: float = 0.1
+    target_noise: float = 0.2
+    target_noise_clip: float = 0.5
+    policy_delay: int = 2
+    actor_hidden: tuple[int, ...] = (64, 64)
+    critic_hidden: tuple[int, ...] = (256, 256)
+    activation: str = "relu"
+    max_grad_norm: float = 10.0
+    compute_dtype: str = "float32"
+    checkpoint_every: int = 100_000
+    policy_every: int = 25_000
+    seed: int = 0
+
+    @property
+    def algo(self) -> str:
+        return "matd3"
+
+
+_FUNCTION_CACHE: dict[str, Any] = {}
+
+
+def _build_functions(cfg: MATD3Config, N: int, O: int, S: int, A: int, action_mask: np.ndarray):
+    """The jitted functions, cached per (config, shapes) so a resumed run in one process does not recompile."""
+    key = json.dumps([dataclasses.asdict(cfg), N, O, S, A, action_mask.tolist()])
+    if key not in _FUNCTION_CACHE:
+        _FUNCTION_CACHE[key] = _make_functions(cfg, N, O, S, A, action_mask)
+    return _FUNCTION_CACHE[key]
+
+
+def _make_functions(cfg: MATD3Config, N: int, O: int, S: int, A: int, action_mask: np.ndarray):
+    import jax
+    import jax.numpy as jnp
+    import optax
+
+    from omiga.nets.layers import MLP
+
+    mask = jnp.asarray(action_mask, jnp.float32)
+    q = MLP(tuple(cfg.critic_hidden), 1, cfg.compute_dtype)
+    actor_opt = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.actor_lr))
+    critic_opt = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.critic_lr))
+
+    def pi(ap, obs):
+        return jnp.tanh(actor_mean(ap, obs, cfg.activation)) * mask
+
+    def qs(cp, s, a):
+        x = jnp.concatenate([s, a.reshape(*a.shape[:-2], N * A)], -1)
+        return q.apply(cp["q1"], x)[..., 0], q.apply(cp["q2"], x)[..., 0]
+
+    def init(key):
+        ka, k1, k2 = jax.random.split(key, 3)
+        ap = actor_init(int(jax.random.randint(ka, (), 0, 2**31 - 1)), N, O, A, tuple(cfg.actor_hidden), math.log(cfg.expl_noise))
+        ap = jax.tree_util.tree_map(jnp.asarray, ap)
+        x = jnp.zeros((1, S + N * A))
+        q_init = jax.jit(q.init)
+        cp = {"q1": q_init(k1, x), "q2": q_init(k2, x)}
+        return {"actor": ap, "critic": cp, "actor_target": ap, "critic_target": cp,
+                "actor_opt": actor_opt.init(ap), "critic_opt": critic_opt.init(cp), "n_updates": jnp.zeros((), jnp.int32)}
+
+    @jax.jit
+    def act(ap, obs, key):
+        a = pi(ap, obs)
+        return jnp.clip(a + cfg.expl_noise * jax.random.normal(key, a.shape) * mask, -1.0, 1.0)
+
+    def one_update(ts, b, key):
+        noise = jnp.clip(cfg.target_noise * jax.random.normal(key, b["act"].shape), -cfg.target_noise_clip, cfg.target_noise_clip)
+        a_next = jnp.clip(pi(ts["actor_target"], b["next_obs"]) + noise * mask, -1.0, 1.0)
+        q1t, q2t = qs(ts["critic_target"], b["next_state"], a_next)
+        y = b["reward"] + cfg.gamma * (1.0 - b["terminal"]) * jnp.minimum(q1t, q2t)
+
+        def critic_loss(cp):
+            q1, q2 = qs(cp, b["state"], b["act"])
+            return jnp.mean((q1 - y) ** 2) + jnp.mean((q2 - y) ** 2), q1.mean()
+
+        (closs, qmean), grads = jax.value_and_grad(critic_loss, has_aux=True)(ts["critic"])
+        updates, copt = critic_opt.update(grads, ts["critic_opt"], ts["critic"])
+        cp = optax.apply_updates(ts["critic"], updates)
+        ts = dict(ts, critic=cp, critic_opt=copt, n_updates=ts["n_updates"] + 1)
+
+        def actor_step(ts):
+            def actor_loss(ap):
+                return -qs(ts["critic"], b["state"], pi(ap, b["obs"]))[0].mean()
+
+            aloss, grads = jax.value_and_grad(actor_loss)(ts["actor"])
+            grads = dict(grads, log_std=jnp.zeros_like(grads["log_std"]))  # fixed exploration std
+            updates, aopt = actor_opt.update(grads, ts["actor_opt"], ts["actor"])
+            ap = optax.apply_updates(ts["actor"], updates)
+            polyak = lambda t, s: jax.tree_util.tree_map(lambda x, y: (1 - cfg.tau) * x + cfg.tau * y, t, s)
+            return dict(ts, actor=ap, actor_opt=aopt, actor_target=polyak(ts["actor_target"], ap),
+                        critic_target=polyak(ts["critic_target"], ts["critic"])), aloss
+
+        ts, aloss = jax.lax.cond(ts["n_updates"] % cfg.policy_delay == 0, actor_step, lambda t: (t, jnp.float32(0.0)), ts)
+        return ts, {"critic_loss": closs, "q_mean": qmean, "actor_loss": aloss}
+
+    @jax.jit
+    def update(ts, batches, key):
+        """batches: dict of [K, B, ...] arrays; K updates in one scan."""
+        K = batches["reward"].shape[0]
+        ts, info = jax.lax.scan(lambda t, xs: one_update(t, xs[0], xs[1]), ts, (batches, jax.random.split(key, K)))
+        return ts, jax.tree_util.tree_map(jnp.mean, info)
+
+    return init, act, update
+
+
+class ReplayBuffer:
+    """Fixed-capacity ring buffer of transitions (numpy); saved as .npy files (no pickle)."""
+
+    FIELDS = ("obs", "state", "act", "reward", "terminal", "next_obs", "next_state")
+
+    def __init__(self, capacity: int, N: int, O: int, S: int, A: int):
+        self.capacity = capacity
+        shapes = {"obs": (N, O), "state": (S,), "act": (N, A), "reward": (), "terminal": (), "next_obs": (N, O), "next_state": (S,)}
+        self.data = {k: np.zeros((capacity, *shape), np.float32) for k, shape in shapes.items()}
+        self.size, self.pos = 0, 0
+
+    def add(self, **batch: np.ndarray) -> None:
+        n = batch["reward"].shape[0]
+        idx = (self.pos + np.arange(n)) % self.capacity
+        for k in self.FIELDS:
+            self.data[k][idx] = batch[k]
+        self.pos = int((self.pos + n) % self.capacity)
+        self.size = int(min(self.size + n, self.capacity))
+
+    def sample(self, rng: np.random.Generator, k: int, b: int) -> dict[str, np.ndarray]:
+        idx = rng.integers(0, self.size, size=(k, b))
+        return {name: self.data[name][idx] for name in self.FIELDS}
+
+    def save(self, folder: Path) -> None:
+        folder.mkdir(parents=True, exist_ok=True)
+        for k in self.FIELDS:
+            tmp = folder / f".{k}.npy.tmp"
+            with open(tmp, "wb") as f:
+                np.save(f, self.data[k][: self.size], allow_pickle=False)
+            tmp.replace(folder / f"{k}.npy")
+        atomic_write_bytes(folder / "meta.json", json.dumps({"size": self.size, "pos": self.pos}).encode())
+
+    def load(self, folder: Path) -> None:
+        meta = json.loads((folder / "meta.json").read_text())
+        for k in self.FIELDS:
+            arr = np.load(folder / f"{k}.npy", allow_pickle=False)
+            self.data[k][: arr.shape[0]] = arr
+        self.size, self.pos = int(meta["size"]), int(meta["pos"])
+
+
+def _config_from_json(text: str) -> MATD3Config:
+    d = json.loads(text)
+    for k in ("actor_hidden", "critic_hidden"):
+        d[k] = tuple(d[k])
+    return MATD3Config(**d)
+
+
+def train(task: str, out: str | Path, steps: int, config: MATD3Config | None = None, resume: bool = False,
+          quiet: bool = False) -> dict[str, Any]:
+    """Train MATD3 on a MaMuJoCo task for ``steps`` env steps; same run-folder layout as the PPO trainer
+    plus ``replay/`` (the replay buffer as .npy files, written with every checkpoint, for ``resume``)."""
+    import jax
+    from flax import serialization
+
+    from omiga.envs.mamujoco import MaMuJoCoVecEnv
+
+    out = Path(out)
+    ckpt_path = out / "checkpoint.msgpack"
+    scenario, conf = parse_task(task)
+    raw = None
+    if resume:
+        if not ckpt_path.exists():
+            raise OmigaInputError("--resume", f"no checkpoint at {ckpt_path}")
+        raw = load_msgpack(ckpt_path)
+        config = _config_from_json(raw["config"])
+        if raw["task"] != task_key(scenario, conf):
+            raise OmigaInputError("--resume", f"checkpoint is for task {raw['task']}, not {task}")
+    elif ckpt_path.exists():
+        raise OmigaInputError("--out", f"{out} already holds a run; pass --resume to continue it or choose another folder")
+    cfg = config or MATD3Config()
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "policies").mkdir(exist_ok=True)
+    env = MaMuJoCoVecEnv(scenario, conf, cfg.num_envs)
+    spec = env.spec
+    N, O, A, S, E = spec.num_agents, spec.obs_dim, spec.action_dim, spec.state_dim, cfg.num_envs
+    action_mask = np.zeros((N, A), np.float32)
+    for i, size in enumerate(spec.action_sizes):
+        action_mask[i, :size] = 1
+    init, act, update = _build_functions(cfg, N, O, S, A, action_mask)
+    key = jax.random.PRNGKey(cfg.seed)
+    key, k_init = jax.random.split(key)
+    ts = init(k_init)
+    buffer = ReplayBuffer(min(cfg.buffer_size, max(steps, 1)), N, O, S, A)
+    rng = np.random.default_rng(cfg.seed)
+    step, next_policy, next_ckpt, update_debt = 0, 0, cfg.checkpoint_every, 0.0
+    recent: list[float] = []
+    if raw is not None:
+        ts = serialization.from_state_dict(ts, raw["train_state"])
+        step, next_policy, next_ckpt = int(raw["step"]), int(raw["next_policy"]), int(raw["next_ckpt"])
+        key = np.asarray(raw["key"], np.uint32)
+        recent = [float(x) for x in np.asarray(raw["recent_returns"]).reshape(-1)]
+        buffer.load(out / "replay")
+        rng = np.random.default_rng([cfg.seed, step])
+    identity = RunningMeanStd((N, O))
+    identity.mean[:], identity.var[:] = 0.0, 1.0 - 1e-8  # MATD3 uses raw observations
+    header = {"task": task_key(scenario, conf), "scenario": scenario, "agent_conf": conf, "trainer": "matd3",
+              "activation": cfg.activation, "hidden": list(cfg.actor_hidden), "obs_sizes": list(spec.obs_sizes),
+              "action_sizes": list(spec.action_sizes), "squash": "tanh", "obs_clip": None}
+
+    def save_policy_file(at_step: int) -> None:
+        h = dict(header, env_steps=at_step, train_return_mean=float(np.mean(recent[-20:])) if recent else None)
+        save_policy(out / "policies" / f"step_{at_step:09d}.policy.msgpack", ts["actor"], identity, h)
+
+    def save_checkpoint() -> None:
+        buffer.save(out / "replay")
+        save_msgpack(ckpt_path, {"train_state": serialization.to_state_dict(ts), "step": step, "key": np.asarray(key),
+                                 "next_policy": next_policy, "next_ckpt": next_ckpt,
+                                 "recent_returns": np.asarray(recent[-100:], np.float64),
+                                 "config": json.dumps(dataclasses.asdict(cfg)), "task": task_key(scenario, conf)})
+
+    logger = RunLogger(out, steps, step, quiet)
+    pad = obs_pad_mask(spec.obs_sizes, O)
+    obs, state, _ = env.reset(seed=cfg.seed * 100_003 + step)
+    obs = clean_obs(obs, pad)
+    ep_ret = np.zeros(E)
+    info: dict[str, float] = {}
+    t_start, last_log = time.time(), step
+    try:
+        while step < steps:
+            if step >= next_policy:
+                save_policy_file(step)
+                next_policy += cfg.policy_every
+            if step < cfg.warmup_steps:
+                a = rng.uniform(-1, 1, (E, N, A)).astype(np.float32) * action_mask
+            else:
+                key, k = jax.random.split(key)
+                a = np.asarray(act(ts["actor"], obs, k))
+            res = env.step(a)
+            final_obs = clean_obs(res.final_obs, pad)
+            buffer.add(obs=obs, state=state, act=a, reward=res.reward, terminal=res.terminal.astype(np.float32),
+                       next_obs=final_obs, next_state=res.final_state)
+            ep_ret += res.reward
+            done = res.terminal | res.truncated
+            for e in np.flatnonzero(done):
+                recent.append(float(ep_ret[e]))
+            ep_ret[done] = 0.0
+            recent = recent[-100:]
+            obs, state = clean_obs(res.obs, pad), res.state
+            step += E
+            if step >= cfg.warmup_steps:
+                update_debt += E * cfg.updates_per_step
+                k_updates = int(update_debt)
+                if k_updates >= 1:
+                    update_debt -= k_updates
+                    key, k = jax.random.split(key)
+                    ts, metrics = update(ts, buffer.sample(rng, k_updates, cfg.batch_size), k)
+                    info = metrics
+            if step - last_log >= 5000 or step >= steps:
+                last_log = step
+                m = {k: float(v) for k, v in info.items()}
+                m["return_mean"] = float(np.mean(recent[-20:])) if recent else float("nan")
+                logger.log(step, m)
+            if step >= next_ckpt:
+                save_checkpoint()
+                next_ckpt += cfg.checkpoint_every
+        if not (out / "policies" / f"step_{step:09d}.policy.msgpack").exists():
+            save_policy_file(step)
+        save_checkpoint()
+    finally:
+        logger.close()
+        env.close()
+    return {"env_steps": step, "return_mean": float(np.mean(recent[-20:])) if recent else float("nan"),
+            "wall_s": time.time() - t_start}

@@ -1,0 +1,64 @@
+"""Dataset recipes: the same committed policy and seed give the same dataset (checksum), on short builds."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from omiga.behaviour.common import load_policy
+from omiga.data import registry as reg
+from omiga.data.format import load_dataset
+from omiga.data.recipes import leading_fraction, rollout, run_recipe
+from omiga.errors import OmigaInputError
+
+POLICY = "hopper-3x1/medium.policy.msgpack"
+
+
+def test_rollout_same_seed_same_checksum():
+    policy = load_policy(reg.CHECKPOINT_ROOT / POLICY)
+    a = rollout("hopper-3x1", policy, 1500, seed=5, num_envs=4)
+    b = rollout("hopper-3x1", policy, 1500, seed=5, num_envs=4)
+    c = rollout("hopper-3x1", policy, 1500, seed=6, num_envs=4)
+    assert a.checksum() == b.checksum() != c.checksum()
+    a.validate()
+    assert a.num_transitions >= 1500 and np.all(np.abs(a.actions) <= 1)
+    assert (a.terminal | a.truncated).sum() == a.num_episodes
+    # padded observation entries are zero (agent 0 and 2 of Hopper see 8 of 9 values)
+    assert np.all(a.obs[:, 0, 8] == 0) and np.all(a.final_obs[:, 2, 8] == 0)
+
+
+def test_registry_build_is_deterministic_and_verified(tmp_path):
+    registry = {"version": 1, "tasks": {}, "datasets": {
+        "t-replay": {"task": "hopper-3x1", "quality": "medium-replay", "size": "lite", "checksum": None,
+                     "recipe": {"kind": "replay", "transitions": 600, "seed": 3, "policies": [
+                         {"policy": "hopper-3x1/replay/step_000000000.policy.msgpack", "fraction": 0.5},
+                         {"policy": POLICY, "fraction": 0.5}]}},
+        "t-medium": {"task": "hopper-3x1", "quality": "medium", "size": "lite", "checksum": None,
+                     "recipe": {"kind": "rollout", "policy": POLICY, "transitions": 500, "seed": 2}},
+        "t-both": {"task": "hopper-3x1", "quality": "medium-expert", "size": "lite", "checksum": None,
+                   "recipe": {"kind": "concat", "parts": ["t-medium", "t-replay"]}},
+    }}
+    first = load_dataset(reg.build_dataset("t-both", registry=registry, out_dir=tmp_path, quiet=True))
+    expected = first.checksum()
+    registry["datasets"]["t-both"]["checksum"] = expected
+    again = reg.build_dataset("t-both", force=True, registry=registry, out_dir=tmp_path / "again", quiet=True)
+    assert load_dataset(again).checksum() == expected
+    parts = [load_dataset(tmp_path / f"{n}.h5") for n in ("t-medium", "t-replay")]
+    assert first.num_transitions == sum(p.num_transitions for p in parts)
+    registry["datasets"]["t-medium"]["checksum"] = "0" * 64
+    with pytest.raises(OmigaInputError, match="checksum"):
+        reg.build_dataset("t-medium", force=True, registry=registry, out_dir=tmp_path / "bad", quiet=True)
+    assert (tmp_path / "bad" / "t-medium.unverified.h5").exists()
+
+
+def test_leading_fraction_takes_whole_episodes():
+    d = rollout("hopper-3x1", None, 400, seed=0, num_envs=2)
+    half = leading_fraction(d, 0.5)
+    half.validate()
+    assert half.num_transitions >= d.num_transitions / 2
+    assert half.num_transitions - half.episode_lengths[-1] < d.num_transitions / 2
+    assert np.array_equal(half.reward, d.reward[: half.num_transitions])
+    with pytest.raises(OmigaInputError):
+        leading_fraction(d, 0)
+    with pytest.raises(OmigaInputError):
+        run_recipe("hopper-3x1", {"kind": "nope"}, reg.CHECKPOINT_ROOT, "", "", lambda n: None)

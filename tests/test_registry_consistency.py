@@ -1,0 +1,87 @@
+"""The committed registry: every dataset has a card, its checkpoints exist, references are usable."""
+
+from __future__ import annotations
+
+import argparse
+import re
+
+import pytest
+
+from omiga.data import registry as reg
+from omiga.data.cards import REPO_ROOT
+from omiga.errors import OmigaInputError
+
+REGISTRY = reg.load_registry()
+NAMES = sorted(REGISTRY["datasets"])
+
+
+def _policies(recipe):
+    if recipe["kind"] == "rollout":
+        return [recipe["policy"]] if recipe["policy"] else []
+    if recipe["kind"] == "replay":
+        return [p["policy"] for p in recipe["policies"]]
+    return []
+
+
+def test_registry_is_not_empty_and_has_the_quickstart_dataset():
+    assert "hopper-3x1-medium-lite" in REGISTRY["datasets"]
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_entry_has_card_checkpoints_and_checksum(name):
+    entry = REGISTRY["datasets"][name]
+    assert re.fullmatch(r"[0-9a-f]{64}", entry["checksum"])
+    card = REPO_ROOT / entry["card"]
+    assert card.exists(), f"missing card {card}"
+    text = card.read_text()
+    assert entry["checksum"] in text and name in text
+    assert (card.parent / f"{name}_returns.png").exists()
+    for policy in _policies(entry["recipe"]):
+        assert (reg.CHECKPOINT_ROOT / policy).exists(), f"{name}: missing checkpoint {policy}"
+    if entry["recipe"]["kind"] == "replay":
+        assert sum(p["fraction"] for p in entry["recipe"]["policies"]) == pytest.approx(1.0)
+    for part in entry["recipe"].get("parts", []):
+        assert part in REGISTRY["datasets"]
+    assert entry["task"] in REGISTRY["tasks"]
+    assert entry["transitions"] > 0 and entry["episodes"] > 0
+
+
+def test_normalised_score_references():
+    for task, refs in REGISTRY["tasks"].items():
+        assert reg.normalised_score(task, refs["random_return"]["mean"]) == pytest.approx(0.0)
+        assert reg.normalised_score(task, refs["expert_return"]["mean"]) == pytest.approx(100.0)
+    assert reg.normalised_score("Hopper-3x1", REGISTRY["tasks"]["hopper-3x1"]["expert_return"]["mean"]) == pytest.approx(100.0)
+    with pytest.raises(OmigaInputError):
+        reg.normalised_score("Swimmer-2x1", 1.0)
+
+
+def test_resolve_dataset(tmp_path):
+    f = tmp_path / "x.h5"
+    f.write_bytes(b"")
+    assert reg.resolve_dataset(str(f)) == f
+    with pytest.raises(OmigaInputError, match="unknown dataset"):
+        reg.resolve_dataset("hopper-3x1-superb")
+    with pytest.raises(OmigaInputError, match="no such dataset file"):
+        reg.resolve_dataset(str(tmp_path / "missing.h5"))
+    with pytest.raises(OmigaInputError):
+        reg.resolve_dataset("hopper-3x1-mix-medium+nope")
+    assert reg.parse_mix("hopper-3x1-mix-medium+expert-lite") == ("hopper-3x1-medium-lite", "hopper-3x1-expert-lite")
+
+
+def test_data_dir_env_override(monkeypatch, tmp_path):
+    monkeypatch.setenv("OMIGA_DATA_DIR", str(tmp_path))
+    assert reg.dataset_path("hopper-3x1-medium-lite") == tmp_path / "hopper-3x1-medium-lite.h5"
+
+
+def test_factory_cli_list(capsys):
+    from omiga.cli.datasets_factory import register_factory
+
+    parser = argparse.ArgumentParser()
+    register_factory(parser.add_subparsers(dest="cmd", required=True))
+    args = parser.parse_args(["list"])
+    assert args.func(args) == 0
+    out = capsys.readouterr().out
+    assert "hopper-3x1-medium-lite" in out and "normalisation references" in out
+    args = parser.parse_args(["mix", "hopper-3x1-medium-lite", "hopper-3x1-nope"])
+    with pytest.raises(OmigaInputError):
+        args.func(args)
