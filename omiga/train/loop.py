@@ -7,6 +7,7 @@ on the device, and returns the per-seed mean of each metric over the chunk.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from typing import Any
 
@@ -25,13 +26,22 @@ def seed_keys(seeds: list[int] | tuple[int, ...]) -> tuple[jax.Array, jax.Array]
     return keys[:, 0], keys[:, 1]
 
 
+@functools.lru_cache(maxsize=16)
+def _batched_init(learner: Learner) -> Callable[[jax.Array], Any]:
+    return jax.jit(jax.vmap(learner.init))
+
+
 def init_states(learner: Learner, init_keys: jax.Array) -> Any:
     """Initial learner states for every seed, stacked on a leading axis."""
-    return jax.jit(jax.vmap(learner.init))(init_keys)
+    return _batched_init(learner)(init_keys)
 
 
+@functools.lru_cache(maxsize=16)
 def make_train_chunk(learner: Learner, batch_size: int, num_updates: int) -> TrainChunk:
-    """A jitted ``(states, keys, data) -> (states, keys, mean_metrics)`` running ``num_updates`` steps per seed."""
+    """A jitted ``(states, keys, data) -> (states, keys, mean_metrics)`` running ``num_updates`` steps per seed.
+
+    Cached per learner object, so fitting the same learner again (or resuming) reuses the compiled code.
+    """
 
     def one_seed(state: Any, key: jax.Array, data: DeviceData) -> tuple[Any, jax.Array, Metrics]:
         def step(carry: tuple[Any, jax.Array], _: None) -> tuple[tuple[Any, jax.Array], Metrics]:

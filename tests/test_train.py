@@ -1,0 +1,168 @@
+"""The fit loop: determinism, checkpoint/resume equivalence, logs, and the train/eval CLI's errors."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import jax
+import numpy as np
+import pytest
+from helpers import make_synthetic_dataset
+
+from omiga.algos import make_learner
+from omiga.cli.main import main
+from omiga.data.format import save_dataset
+from omiga.train.fit import CHECKPOINT_NAME, TrainConfig, fit
+from omiga.train.sampler import learner_spec, next_row_index, sample_batch, to_device
+
+SMALL = {"hidden": (16, 16), "mixer_hidden": 8}
+
+
+def _config(tmp_path, name: str, steps: int, **kw) -> TrainConfig:
+    fields = dict(steps=steps, batch_size=32, seeds=(0, 3), obs_mode="global", log_every=50, checkpoint_every=100,
+                  out_dir=str(tmp_path / name), tensorboard=False, progress=False)
+    fields.update(kw)
+    return TrainConfig(**fields)
+
+
+def _leaves(state) -> list[np.ndarray]:
+    return [np.asarray(x) for x in jax.tree_util.tree_leaves(state)]
+
+
+def test_next_rows_point_inside_the_episode_then_to_its_final_row():
+    np.testing.assert_array_equal(next_row_index(np.array([3, 1, 2])), [1, 2, 6, 7, 5, 8])
+
+
+def test_sampled_batches_follow_the_dataset(tmp_path):
+    dataset = make_synthetic_dataset(num_agents=2, episodes=3, seed=1)
+    data = to_device(dataset, "local")
+    batch = jax.jit(sample_batch, static_argnums=2)(data, jax.random.PRNGKey(0), 64)
+    rows = np.asarray(jax.random.randint(jax.random.PRNGKey(0), (64,), 0, dataset.num_transitions))
+    next_rows = next_row_index(dataset.episode_lengths)[rows]
+    all_obs = np.concatenate([dataset.obs, dataset.final_obs])
+    np.testing.assert_array_equal(np.asarray(batch.obs), dataset.obs[rows])
+    np.testing.assert_array_equal(np.asarray(batch.next_obs), all_obs[next_rows])
+    np.testing.assert_array_equal(np.asarray(batch.terminal), dataset.terminal[rows].astype(np.float32))
+    global_batch = sample_batch(to_device(dataset, "global"), jax.random.PRNGKey(0), 64)
+    assert global_batch.obs.shape == (64, 2, dataset.state.shape[1] + 2)
+    np.testing.assert_allclose(np.asarray(global_batch.obs).mean(-1), 0.0, atol=1e-5)  # z-scored per vector
+
+
+def test_same_seed_same_numbers_and_resume_is_exact(tmp_path):
+    dataset = make_synthetic_dataset(num_agents=3, episodes=6, seed=2)
+    learner = make_learner("omiga", learner_spec(dataset, "global"), **SMALL)
+    straight = fit(learner, dataset, _config(tmp_path, "straight", 300))
+    again = fit(learner, dataset, _config(tmp_path, "again", 300))
+    for a, b in zip(_leaves(straight.state), _leaves(again.state)):
+        np.testing.assert_array_equal(a, b)
+
+    # An interrupted run: 200 steps, then --resume to 300 with the checkpoint written at step 200.
+    first = fit(learner, dataset, _config(tmp_path, "split", 200))
+    assert (first.out_dir / CHECKPOINT_NAME).exists()
+    resumed = fit(learner, dataset, _config(tmp_path, "split", 300), resume=True)
+    assert resumed.step == 300
+    for a, b in zip(_leaves(straight.state), _leaves(resumed.state)):
+        np.testing.assert_array_equal(a, b)
+    read = lambda path: list(csv.reader(path.open()))
+    straight_rows, resumed_rows = read(straight.out_dir / "metrics.csv"), read(resumed.out_dir / "metrics.csv")
+    assert [r[:-1] for r in straight_rows] == [r[:-1] for r in resumed_rows]  # all but the it/s column
+    assert [int(r[0]) for r in resumed_rows[1:]] == [50, 50, 100, 100, 150, 150, 200, 200, 250, 250, 300, 300]
+
+
+def test_resume_replaces_logs_written_after_the_checkpoint(tmp_path):
+    dataset = make_synthetic_dataset(num_agents=2, episodes=4, seed=3)
+    learner = make_learner("omiga", learner_spec(dataset, "global"), **SMALL)
+    fit(learner, dataset, _config(tmp_path, "run", 150, checkpoint_every=100, log_every=50))
+    # The checkpoint is the final one (step 150); pretend the process died after step 100's checkpoint.
+    fit(learner, dataset, _config(tmp_path, "base", 100, checkpoint_every=100, log_every=50))
+    ckpt_100 = (tmp_path / "base" / CHECKPOINT_NAME).read_bytes()
+    (tmp_path / "run" / CHECKPOINT_NAME).write_bytes(ckpt_100)
+    resumed = fit(learner, dataset, _config(tmp_path, "run", 150, checkpoint_every=100, log_every=50), resume=True)
+    steps = [int(r[0]) for r in list(csv.reader((resumed.out_dir / "metrics.csv").open()))[1:]]
+    assert steps == sorted(steps) and steps.count(150) == 2  # no duplicated rows past the checkpoint
+
+
+def test_fit_refuses_to_overwrite_or_resume_a_different_run(tmp_path):
+    from omiga.errors import OmigaInputError
+
+    dataset = make_synthetic_dataset(num_agents=2, episodes=4, seed=4)
+    learner = make_learner("omiga", learner_spec(dataset, "global"), **SMALL)
+    fit(learner, dataset, _config(tmp_path, "run", 100))
+    with pytest.raises(OmigaInputError, match="already holds a checkpoint"):
+        fit(learner, dataset, _config(tmp_path, "run", 100))
+    other = make_learner("omiga", learner_spec(dataset, "global"), alpha=3.0, **SMALL)
+    with pytest.raises(OmigaInputError, match="algo_config"):
+        fit(other, dataset, _config(tmp_path, "run", 200), resume=True)
+    with pytest.raises(OmigaInputError, match="no checkpoint"):
+        fit(learner, dataset, _config(tmp_path, "fresh", 100), resume=True)
+
+
+def _cli(capsys, *argv: str) -> tuple[int, str, str]:
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_cli_train_then_eval_then_resume(tmp_path, capsys):
+    """A real MaMuJoCo round trip on a tiny Hopper-shaped dataset: train, evaluate, re-evaluate, resume."""
+    from omiga.envs import mamujoco_spec
+
+    spec = mamujoco_spec("Hopper", "3x1", episode_limit=20)
+    dataset = make_synthetic_dataset(num_agents=3, episodes=5, seed=5, episode_limit=20, state_dim=spec.state_dim)
+    rng = np.random.default_rng(0)
+    pad = (np.arange(spec.obs_dim)[None, :] < np.array(spec.obs_sizes)[:, None]).astype(np.float32)
+    dataset.obs = rng.normal(size=(dataset.num_transitions, 3, spec.obs_dim)).astype(np.float32) * pad
+    dataset.final_obs = rng.normal(size=(dataset.num_episodes, 3, spec.obs_dim)).astype(np.float32) * pad
+    dataset.obs_sizes = np.array(spec.obs_sizes)
+    dataset.metadata.scenario, dataset.metadata.agent_conf = "Hopper", "3x1"
+    dataset.action_sizes = np.ones(3, np.int64)
+    dataset.actions = dataset.actions[..., :1].copy()
+    path = tmp_path / "hopper.hdf5"
+    save_dataset(dataset, path)
+    out = tmp_path / "run"
+    args = ["train", "--dataset", str(path), "--steps", "100", "--seeds", "0,1", "--log-every", "50",
+            "--eval-every", "50", "--eval-episodes", "2", "--hidden", "16,16", "--mixer-hidden", "8",
+            "--out", str(out), "--no-progress", "--no-tensorboard"]
+    code, stdout, err = _cli(capsys, *args)
+    assert code == 0, err
+    assert "seed 0: return" in stdout and "dataset behaviour return" in stdout
+    summary = json.loads((out / "results.json").read_text())
+    assert [h["step"] for h in summary["history"]] == [50, 100]
+    assert summary["run"]["algo_config"]["hidden"] == [16, 16]
+    code, stdout, err = _cli(capsys, "eval", str(out), "--episodes", "2", "--json")
+    assert code == 0, err
+    evaluated = json.loads(stdout)
+    np.testing.assert_allclose(evaluated["return_mean"], summary["final"]["return_mean"], rtol=1e-5)
+    code, _, err = _cli(capsys, *args[:4], "200", *args[5:], "--resume")
+    assert code == 0, err
+    assert json.loads((out / "results.json").read_text())["step"] == 200
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["train", "--dataset", "{missing}"], "no such"),
+    (["train", "--dataset", "{good}", "--algo", "nope"], "unknown algorithm"),
+    (["train", "--dataset", "{good}", "--steps", "0"], "--steps"),
+    (["train", "--dataset", "{good}", "--seeds", "1,1"], "distinct seeds"),
+    (["train", "--dataset", "{good}", "--resume", "--no-eval", "--out", "{fresh}"], "no checkpoint"),
+    (["train", "--dataset", "{mismatch}", "--steps", "10"], "agents"),
+    (["train", "--dataset", "{unknown_scenario}", "--steps", "10"], "unknown MaMuJoCo scenario"),
+    (["eval", "{missing}"], "no such checkpoint"),
+    (["eval", "{good}"], "not a readable omiga checkpoint"),
+])
+def test_cli_bad_input_is_one_line_and_exit_2(tmp_path, capsys, argv, needle):
+    good = tmp_path / "good.hdf5"
+    dataset = make_synthetic_dataset(num_agents=3, episodes=3, seed=6)
+    dataset.metadata.scenario, dataset.metadata.agent_conf = "Hopper", "3x1"
+    save_dataset(dataset, good)  # Hopper has state 11 and 1 action per agent: this one does not match
+    mismatch = tmp_path / "mismatch.hdf5"
+    save_dataset(dataset, mismatch)
+    unknown = make_synthetic_dataset(num_agents=3, episodes=3, seed=6)
+    unknown.metadata.scenario = "Octopus"
+    save_dataset(unknown, tmp_path / "unknown.hdf5")
+    names = {"missing": str(tmp_path / "missing.hdf5"), "good": str(good), "fresh": str(tmp_path / "fresh"),
+             "mismatch": str(mismatch), "unknown_scenario": str(tmp_path / "unknown.hdf5")}
+    code, _, err = _cli(capsys, *[a.format(**names) for a in argv], "--no-progress" if argv[0] == "train" else "--json")
+    assert code == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("omiga: error:") and needle in lines[0], err
