@@ -9,7 +9,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import shutil
 import typing
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -82,6 +84,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--checkpoint-every", type=int, default=defaults.checkpoint_every)
     p.add_argument("--out", default=None, help="run folder (default runs/<dataset>/<algo>)")
     p.add_argument("--resume", action="store_true", help="continue the run folder's checkpoint")
+    p.add_argument("--overwrite", action="store_true", help="delete an earlier run in the run folder first")
     p.add_argument("--no-tensorboard", action="store_true")
     p.add_argument("--no-progress", action="store_true")
     group = p.add_argument_group("algorithm options (fields of the algorithm's config)")
@@ -104,6 +107,10 @@ def run_train(args: argparse.Namespace) -> int:
 
     overrides = {k[len("algo__"):]: v for k, v in vars(args).items() if k.startswith("algo__") and v is not None}
     out = args.out or f"runs/{str(args.dataset).replace('/', '_')}/{args.algo.replace('/', '')}"
+    if args.overwrite and args.resume:
+        raise OmigaInputError("--overwrite", "cannot be combined with --resume")
+    if args.overwrite:
+        remove_run(Path(out))
     config = TrainConfig(steps=args.steps, batch_size=args.batch_size, seeds=args.seeds, obs_mode=args.obs_mode,
                          eval_every=args.eval_every, eval_episodes=args.eval_episodes, log_every=args.log_every,
                          checkpoint_every=args.checkpoint_every, out_dir=out, tensorboard=not args.no_tensorboard,
@@ -117,6 +124,15 @@ def run_train(args: argparse.Namespace) -> int:
     if result.final_returns is not None:
         _print_returns(result.final_returns, summary["final"].get("normalised_score"), list(config.seeds))
     return 0
+
+
+def remove_run(out: Path) -> None:
+    """Delete what a run writes in its folder (nothing else in it is touched)."""
+    from omiga.train.fit import CHECKPOINT_NAME
+
+    for name in (CHECKPOINT_NAME, "metrics.csv", "evaluations.csv", "results.json"):
+        (out / name).unlink(missing_ok=True)
+    shutil.rmtree(out / "tb", ignore_errors=True)
 
 
 def _print_returns(returns: np.ndarray, scores: list[float] | None, seeds: list[int]) -> None:
