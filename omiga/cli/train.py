@@ -147,10 +147,16 @@ def run_eval(args: argparse.Namespace) -> int:
 
     if args.episodes <= 0:
         raise OmigaInputError("--episodes", f"must be > 0, got {args.episodes}")
+    from omiga.data.format import DatasetMetadata
+    from omiga.train.run import score_function
+
     result, run = evaluate_checkpoint(args.checkpoint, args.episodes, args.env_seed)
+    score_fn = score_function(DatasetMetadata(**run["dataset_metadata"]))
+    scores = None if score_fn is None else score_fn(result.returns).mean(axis=1).tolist()
     if args.json:
-        print(json.dumps({"step": run["step"], "seeds": run["train"]["seeds"], **result.summary()}))
+        print(json.dumps({"step": run["step"], "seeds": run["train"]["seeds"], **result.summary(),
+                          **({"normalised_score": scores} if scores else {})}))
     else:
         print(f"{run['algo']} checkpoint at step {run['step']}:")
-        _print_returns(result.returns, None, run["train"]["seeds"])
+        _print_returns(result.returns, scores, run["train"]["seeds"])
     return 0
