@@ -246,10 +246,17 @@ class RunLogger:
         for k, v in row.items():
             if k not in ("env_steps", "time") and np.isfinite(v):
                 self.writer.add_scalar(k, v, step)
-        if self._fields is None:
-            self._fields = list(row)
+        if self._fields is None or any(k not in self._fields for k in row):
+            old_rows = []
+            if self._fields is not None and self.csv_path.exists():
+                with open(self.csv_path, newline="") as f:
+                    old_rows = list(csv.DictReader(f))
+            self._fields = (self._fields or []) + [k for k in row if k not in (self._fields or [])]
             with open(self.csv_path, "w", newline="") as f:
-                csv.writer(f).writerow(self._fields)
+                w = csv.writer(f)
+                w.writerow(self._fields)
+                for r in old_rows:
+                    w.writerow([r.get(k, "") for k in self._fields])
         with open(self.csv_path, "a", newline="") as f:
             csv.writer(f).writerow([row.get(k, "") for k in self._fields])
         self.bar.n = step

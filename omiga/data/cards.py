@@ -64,7 +64,7 @@ def card_markdown(name: str, entry: dict[str, Any], task_refs: dict[str, Any], h
         f"| normalised score of the mean | {norm:.1f} |",
         f"| terminal / truncated episode ends | {entry['terminals']} / {entry['truncations']} |",
         f"| checksum (SHA-256 of the arrays) | `{entry['checksum']}` |",
-        f"| build time on the reference machine | {entry['build_seconds']:.0f} s |",
+        f"| build time (shared 2-core machine, under load) | {entry['build_seconds']:.0f} s |",
         "",
         f"![return histogram]({histogram_name})",
         "",
@@ -107,7 +107,8 @@ def write_index(registry: dict[str, Any], cards_dir: Path | None = None) -> Path
         b = e.get("behaviour", {})
         lines.append(f"| [{name}]({name}.md) | {b.get('trainer', '-')} @ {b.get('env_steps', '-')} | {e['transitions']:,} | "
                      f"{e['episodes']:,} | {e['returns']['mean']:.0f} ± {e['returns']['std']:.0f} | {e.get('target_return') or '-'} |")
-    lines += ["", "Mixed datasets (half of each of two qualities): `omiga datasets mix <task>-<a> <task>-<b>`.", ""]
+    lines += ["", "Mixed datasets (half of each of two qualities): `omiga datasets mix <task>-<a> <task>-<b>`.",
+              "How the datasets and behaviour policies are made: [BEHAVIOUR.md](BEHAVIOUR.md).", ""]
     path = cards_dir / "README.md"
     path.write_text("\n".join(lines))
     return path

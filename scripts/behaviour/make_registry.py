@@ -80,8 +80,17 @@ def main() -> None:
     ap.add_argument("--sizes", nargs="+", default=["lite", "full"], choices=list(SIZES))
     ap.add_argument("--qualities", nargs="+", default=list(QUALITIES), choices=list(QUALITIES))
     ap.add_argument("--random-episodes", type=int, default=50)
+    ap.add_argument("--cards-only", action="store_true",
+                    help="only rewrite the task's cards and the index from the registry and the cached datasets")
     args = ap.parse_args()
     task = args.task
+    if args.cards_only:
+        registry = reg.load_registry()
+        for name, entry in registry["datasets"].items():
+            if entry["task"] == task:
+                write_card(name, entry, registry["tasks"][task], load_dataset(reg.build_dataset(name, registry=registry)).episode_returns())
+        write_index(registry)
+        return
     scenario, conf = parse_task(task)
     selection = json.loads((reg.CHECKPOINT_ROOT / task / "selection.json").read_text())
     registry = json.loads(reg.REGISTRY_FILE.read_text()) if reg.REGISTRY_FILE.exists() else {"version": 1, "tasks": {}, "datasets": {}}
