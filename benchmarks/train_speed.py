@@ -1,0 +1,451 @@
+"""OMIGA training speed at the paper's sizes (a benchmark, not a test).
+
+For each shape (Ant 2x4, Hopper 3x1, HalfCheetah 6x1) it measures, in the same run:
+
+* omiga's update through the real training path — ``make_train_chunk`` (jit of a vmap over seeds of a
+  lax.scan over updates, minibatches sampled on the device from a :class:`DeviceData`) on synthetic
+  data of the right shapes, batch 128, hidden 256x2, mixer hidden 64 — for each ``--dtypes`` compute
+  dtype and each ``--seeds-batch`` number of vmapped seeds;
+* our PyTorch re-implementation of the paper authors' update (``benchmarks/torch_reference.py``), so
+  the speed-up is a ratio of figures measured under the same machine load;
+* the analytic matmul FLOPs of one update and the machine's measured matmul peak (float32 and bf16,
+  PyTorch/oneDNN and XLA), hence the share of peak reached.
+
+Measurements are interleaved in ``--rounds`` rounds (each config ``--seconds`` per round) so that load
+changes hit every config alike; the best round is reported (load only ever slows a run down) with the
+median alongside. Prints a table and writes ``--out`` (JSON, atomically).
+
+    python benchmarks/train_speed.py                       # all shapes, float32 + bfloat16, 1 and 5 seeds
+    python benchmarks/train_speed.py --shapes ant --seconds 1 --rounds 2 --seeds-batch 1
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures
+import datetime
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+# libgomp's default busy-waiting makes a 2-thread torch run collapse (to ~1 it/s) when other processes
+# compete for the cores; passive waiting keeps it at its loaded-machine speed. Must precede `import torch`.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "benchmarks"))
+
+import jax  # noqa: E402
+import jaxlib  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from omiga.algos import LearnerSpec, make_learner  # noqa: E402
+from omiga.train.loop import init_states, make_train_chunk, seed_keys  # noqa: E402
+from omiga.train.sampler import DeviceData  # noqa: E402
+
+# name -> (agents, per-agent input size (paper's global view incl. id), action size per agent)
+SHAPES: dict[str, tuple[int, int, int]] = {"ant": (2, 113, 4), "hopper": (3, 14, 1), "halfcheetah": (6, 23, 1)}
+LABELS = {"ant": "Ant 2x4", "hopper": "Hopper 3x1", "halfcheetah": "HalfCheetah 6x1"}
+# The paper authors' PyTorch code on this machine (2 threads), and a float32 FLOP bound at ~250 GFLOP/s
+# (from /work/shared/FACTS.md, "Speed on this machine").
+PUBLISHED_TORCH = {"ant": 110.0, "hopper": 114.0, "halfcheetah": 68.0}
+PUBLISHED_FP32_BOUND = {"ant": 490.0, "hopper": 425.0, "halfcheetah": 205.0}
+BATCH, HIDDEN, MIXER_HIDDEN = 128, (256, 256), 64
+DATA_ROWS = 10_000
+
+
+# ------------------------------------------------------------------------------------------- FLOPs
+def mlp_flops(rows: int, dims: list[int], backward: bool) -> int:
+    """Matmul FLOPs (2 per multiply-add) of an MLP forward, plus its backward when ``backward``.
+
+    The backward needs every weight gradient (as many FLOPs as the forward) and the activation gradient
+    of every layer but the first (its input is data).
+    """
+    fwd = sum(2 * rows * a * b for a, b in zip(dims[:-1], dims[1:]))
+    if not backward:
+        return fwd
+    return 3 * fwd - 2 * rows * dims[0] * dims[1]
+
+
+def update_flops(num_agents: int, obs_dim: int, action_dim: int, batch: int = BATCH,
+                 hidden: tuple[int, ...] = HIDDEN, mixer_hidden: int = MIXER_HIDDEN) -> dict[str, int]:
+    """Matmul FLOPs of one OMIGA update (shared networks, one-hot id appended; state = obs_dim)."""
+    n, rows, h = num_agents, batch * num_agents, list(hidden)
+    q = [obs_dim + action_dim + n, *h, 1]
+    v = [obs_dim + n, *h, 1]
+    pi = [obs_dim + n, *h, 2 * action_dim]
+    w = [obs_dim, mixer_hidden, n]
+    b = [obs_dim, mixer_hidden, 1]
+    parts = {
+        "q_target_forward": mlp_flops(rows, q, False),
+        "q_forward_backward": mlp_flops(rows, q, True),
+        "v_target_forward_next": mlp_flops(rows, v, False),
+        "v_forward_backward": mlp_flops(rows, v, True),
+        "policy_forward_backward": mlp_flops(rows, pi, True),
+        # target mixer: w(s) (its b(s) is unused), w(s') and b(s'); online mixer forward + backward.
+        "mixer_target_forward": mlp_flops(batch, w, False) + mlp_flops(batch, w, False) + mlp_flops(batch, b, False),
+        "mixer_forward_backward": mlp_flops(batch, w, True) + mlp_flops(batch, b, True),
+    }
+    parts["total"] = sum(parts.values())
+    return parts
+
+
+# ------------------------------------------------------------------------------------------ timing
+def timed(run_once: Callable[[], int], seconds: float) -> float:
+    """Calls ``run_once`` (returns how many updates it ran, blocking) for ``seconds``; updates/s."""
+    done, start = 0, time.perf_counter()
+    while True:
+        done += run_once()
+        elapsed = time.perf_counter() - start
+        if elapsed >= seconds:
+            return done / elapsed
+
+
+def synthetic_data(num_agents: int, obs_dim: int, action_dim: int, seed: int = 0) -> DeviceData:
+    r = np.random.default_rng(seed)
+    t, episodes = DATA_ROWS, 10
+    lengths = np.full(episodes, t // episodes)
+    next_index = np.arange(1, t + 1)
+    next_index[np.cumsum(lengths) - 1] = t + np.arange(episodes)
+    return DeviceData(
+        state=jnp.asarray(r.normal(size=(t + episodes, obs_dim)), jnp.float32),
+        obs=jnp.asarray(r.normal(size=(t + episodes, num_agents, obs_dim)), jnp.float32),
+        avail=None,
+        actions=jnp.asarray(np.tanh(r.normal(size=(t, num_agents, action_dim))), jnp.float32),
+        reward=jnp.asarray(r.normal(size=t), jnp.float32),
+        terminal=jnp.asarray(r.random(t) < 0.001, jnp.float32),
+        next_index=jnp.asarray(next_index, jnp.int32),
+        num_agents=num_agents, obs_mode="local", stored_mode="local")
+
+
+class JaxConfig:
+    """One omiga training chunk (shape, dtype, vmapped seeds), compiled ahead of the measurement."""
+
+    def __init__(self, shape: str, dtype: str, seeds: int, chunk: int):
+        n, o, a = SHAPES[shape]
+        self.shape, self.dtype, self.seeds, self.chunk = shape, dtype, seeds, chunk
+        self.data = synthetic_data(n, o, a)
+        spec = LearnerSpec(num_agents=n, obs_dim=o, state_dim=o, action_sizes=(a,) * n, discrete=False)
+        learner = make_learner("omiga", spec, compute_dtype=dtype, hidden=HIDDEN, mixer_hidden=MIXER_HIDDEN)
+        init_keys, self.keys = seed_keys(list(range(seeds)))
+        self.states = init_states(learner, init_keys)
+        self.train_chunk = make_train_chunk(learner, BATCH, chunk)
+        self.compiled = None
+        self.compile_s = 0.0
+
+    def compile(self) -> None:
+        start = time.perf_counter()
+        self.compiled = self.train_chunk.lower(self.states, self.keys, self.data).compile()
+        self.compile_s = time.perf_counter() - start
+
+    def run_once(self) -> int:
+        self.states, self.keys, metrics = self.compiled(self.states, self.keys, self.data)
+        jax.block_until_ready(metrics)
+        return self.chunk
+
+    def warm(self) -> bool:
+        self.states, self.keys, metrics = self.compiled(self.states, self.keys, self.data)
+        return bool(all(np.isfinite(np.asarray(v)).all() for v in metrics.values()))
+
+
+class TorchConfig:
+    def __init__(self, shape: str, threads: int):
+        from torch_reference import finite, make_reference
+
+        n, o, a = SHAPES[shape]
+        self.threads = threads
+        self.step, _ = make_reference(n, o, a, BATCH, HIDDEN, MIXER_HIDDEN)
+        self._finite = finite
+
+    def warm(self) -> bool:
+        import torch
+
+        torch.set_num_threads(self.threads)
+        for _ in range(10):
+            metrics = self.step()
+        return self._finite({k: v.detach() for k, v in metrics.items()})
+
+    def measure(self, seconds: float) -> float:
+        import torch
+
+        torch.set_num_threads(self.threads)
+        return timed(self.run_once, seconds)
+
+    def run_once(self) -> int:
+        self.step()
+        return 1
+
+
+# -------------------------------------------------------------------------------------------- peak
+def torch_matmul_gflops(n: int, dtype_name: str, seconds: float) -> float:
+    import torch
+
+    dtype = {"float32": torch.float32, "bfloat16": torch.bfloat16}[dtype_name]
+    a, b = torch.randn(n, n).to(dtype), torch.randn(n, n).to(dtype)
+    for _ in range(3):
+        torch.mm(a, b)
+    best, end = 0.0, time.perf_counter() + seconds
+    while time.perf_counter() < end:
+        start = time.perf_counter()
+        torch.mm(a, b)
+        best = max(best, 2 * n**3 / (time.perf_counter() - start) / 1e9)
+    return best
+
+
+def xla_matmul_gflops(n: int, dtype_name: str, seconds: float, reps: int = 8) -> float:
+    dtype = jnp.dtype(dtype_name)
+    xs = jax.random.normal(jax.random.PRNGKey(0), (reps, n, n)).astype(dtype)
+    w = jax.random.normal(jax.random.PRNGKey(1), (n, n)).astype(dtype)
+
+    @jax.jit
+    def chain(xs, w):
+        def body(acc, x):
+            return acc + jnp.dot(x, w, preferred_element_type=jnp.float32), None
+        return jax.lax.scan(body, jnp.zeros((n, n), jnp.float32), xs)[0]
+
+    chain(xs, w).block_until_ready()
+    best, end = 0.0, time.perf_counter() + seconds
+    while time.perf_counter() < end:
+        start = time.perf_counter()
+        chain(xs, w).block_until_ready()
+        best = max(best, reps * 2 * n**3 / (time.perf_counter() - start) / 1e9)
+    return best
+
+
+def measure_peaks(seconds: float, with_torch: bool) -> dict[str, Any]:
+    peaks: dict[str, Any] = {"matmul_size": 1024}
+    for dtype in ("float32", "bfloat16"):
+        peaks[f"xla_{dtype}_gflops"] = round(xla_matmul_gflops(1024, dtype, seconds), 1)
+        if with_torch:
+            peaks[f"torch_{dtype}_gflops"] = round(torch_matmul_gflops(1024, dtype, seconds), 1)
+    fp32 = [peaks[k] for k in ("torch_float32_gflops", "xla_float32_gflops") if k in peaks]
+    bf16 = [peaks[k] for k in ("torch_bfloat16_gflops", "xla_bfloat16_gflops") if k in peaks]
+    peaks["float32_peak_gflops"] = max(fp32)
+    peaks["bfloat16_peak_gflops"] = max(bf16)
+    return peaks
+
+
+# ------------------------------------------------------------------------------------------ report
+def git_commit() -> dict[str, Any]:
+    def git(*args: str) -> str:
+        return subprocess.run(["git", *args], cwd=REPO, capture_output=True, text=True, check=False).stdout.strip()
+
+    dirty = git("status", "--porcelain", "--", "omiga", "benchmarks")
+    return {"commit": git("rev-parse", "HEAD"), "dirty_package_or_benchmarks": bool(dirty)}
+
+
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def write_json_atomic(path: Path, payload: dict[str, Any]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(payload, f, indent=2)
+            f.write("\n")
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def summary(values: list[float]) -> dict[str, Any]:
+    return {"best": round(max(values), 1), "median": round(statistics.median(values), 1),
+            "rounds": [round(v, 1) for v in values]}
+
+
+def print_table(result: dict[str, Any]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    peaks = result["peaks"]
+    table = Table(title="OMIGA update speed (iterations/s, best of rounds; x = ratio to the torch reference measured in the same run)")
+    table.add_column("shape")
+    table.add_column("GFLOP/it", justify="right")
+    table.add_column("torch ref (published)", justify="right")
+    dtypes = result["args"]["dtypes"]
+    seeds_batch = result["args"]["seeds_batch"]
+    for dtype in dtypes:
+        for s in seeds_batch:
+            table.add_column(f"omiga {dtype}" + ("" if s == 1 else f" {s} seeds (seed-it/s)"), justify="right")
+    for dtype in dtypes:
+        table.add_column(f"{dtype} GFLOP/s (share of fp32 peak)", justify="right")
+    for shape, r in result["shapes"].items():
+        torch_best = r.get("torch_reference", {}).get("best")
+        threads = r.get("torch_reference", {}).get("threads")
+        row = [LABELS[shape], f"{r['flops_per_iteration']['total'] / 1e9:.3f}",
+               (f"{torch_best:.0f} [{threads}t]" if torch_best else "-") + f" ({PUBLISHED_TORCH[shape]:.0f})"]
+        for dtype in dtypes:
+            for s in seeds_batch:
+                m = r["omiga"][dtype][str(s)]
+                ratio = f" x{m['speedup_vs_torch']:.2f}" if "speedup_vs_torch" in m else ""
+                row.append(f"{m['seed_iterations_per_s']['best']:.0f}{ratio}")
+        for dtype in dtypes:
+            m = r["omiga"][dtype]["1"]
+            row.append(f"{m['gflops']:.0f} ({100 * m['share_of_fp32_peak']:.0f}%)")
+        table.add_row(*row)
+    console = Console(width=200)
+    console.print(table)
+    load = result["machine"]["load_average_1min"]
+    console.print(f"fp32 matmul peak {peaks['float32_peak_gflops']:.0f} GFLOP/s, bf16 {peaks['bfloat16_peak_gflops']:.0f} "
+                  f"(xla fp32 {peaks['xla_float32_gflops']:.0f}, xla bf16 {peaks['xla_bfloat16_gflops']:.0f}"
+                  + (f", torch fp32 {peaks['torch_float32_gflops']:.0f}, torch bf16 {peaks['torch_bfloat16_gflops']:.0f}" if "torch_float32_gflops" in peaks else "")
+                  + f"); 1-min load average during the run {load['min']:.1f}-{load['max']:.1f} on {result['machine']['cpus']} CPUs")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--shapes", default="ant,hopper,halfcheetah", help="comma list of " + ",".join(SHAPES))
+    parser.add_argument("--dtypes", default="float32,bfloat16", help="omiga compute dtypes")
+    parser.add_argument("--seeds-batch", default="1,5", help="numbers of seeds vmapped in one chunk")
+    parser.add_argument("--seconds", type=float, default=1.5, help="seconds per measurement (per config and round)")
+    parser.add_argument("--rounds", type=int, default=3, help="interleaved rounds of measurements")
+    parser.add_argument("--chunk", type=int, default=100, help="updates per compiled call (lax.scan length)")
+    parser.add_argument("--peak-seconds", type=float, default=1.0, help="seconds per matmul peak measurement")
+    parser.add_argument("--no-torch", action="store_true", help="skip the PyTorch reference")
+    parser.add_argument("--torch-threads", default=None,
+                        help="comma list of torch thread counts to measure (the best is the reference); "
+                             "default: the number of CPUs and 1")
+    parser.add_argument("--cache-dir", default=str(Path.home() / ".cache" / "omiga" / "jax_benchmark_cache"),
+                        help="persistent XLA compilation cache ('' to disable); saves the compile time of reruns")
+    parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "train_speed.json")
+    args = parser.parse_args(argv)
+    shapes = [s for s in args.shapes.split(",") if s]
+    dtypes = [d for d in args.dtypes.split(",") if d]
+    seeds_batch = [int(s) for s in args.seeds_batch.split(",") if s]
+    unknown = [s for s in shapes if s not in SHAPES]
+    if unknown:
+        parser.error(f"unknown shapes {unknown} (known: {', '.join(SHAPES)})")
+    with_torch = not args.no_torch
+    if args.cache_dir:
+        jax.config.update("jax_compilation_cache_dir", args.cache_dir)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    if with_torch:
+        import torch
+
+        torch_version = torch.__version__
+        default_threads = torch.get_num_threads()
+        thread_counts = ([int(t) for t in args.torch_threads.split(",")] if args.torch_threads
+                         else sorted({default_threads, 1}, reverse=True))
+    loads: list[float] = [os.getloadavg()[0]]
+    started = time.time()
+
+    print(f"compiling {len(shapes) * len(dtypes) * len(seeds_batch)} omiga training chunks ...", flush=True)
+    jax_configs = {(s, d, n): JaxConfig(s, d, n, args.chunk) for s in shapes for d in dtypes for n in seeds_batch}
+    with concurrent.futures.ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
+        list(pool.map(lambda c: c.compile(), jax_configs.values()))
+    finite = {f"{s}/{d}/{n}": c.warm() for (s, d, n), c in jax_configs.items()}
+    torch_configs = {}
+    if with_torch:
+        torch_configs = {(s, t): TorchConfig(s, t) for s in shapes for t in thread_counts}
+        finite.update({f"{s}/torch/{t}threads": c.warm() for (s, t), c in torch_configs.items()})
+    compile_done = time.time()
+
+    print("measuring matmul peaks ...", flush=True)
+    if with_torch:
+        torch.set_num_threads(default_threads)
+    peaks = measure_peaks(args.peak_seconds, with_torch)
+    loads.append(os.getloadavg()[0])
+
+    timings: dict[tuple, list[float]] = {}
+    for rnd in range(args.rounds):
+        print(f"round {rnd + 1}/{args.rounds} ...", flush=True)
+        for s in shapes:
+            if with_torch:
+                for t in thread_counts:
+                    timings.setdefault((s, "torch", t), []).append(torch_configs[(s, t)].measure(args.seconds))
+                    loads.append(os.getloadavg()[0])
+            for d in dtypes:
+                for n in seeds_batch:
+                    c = jax_configs[(s, d, n)]
+                    timings.setdefault((s, d, n), []).append(timed(c.run_once, args.seconds) * 1.0)
+                    loads.append(os.getloadavg()[0])
+
+    shape_results: dict[str, Any] = {}
+    for s in shapes:
+        n_agents, o, a = SHAPES[s]
+        flops = update_flops(n_agents, o, a)
+        r: dict[str, Any] = {"agents": n_agents, "obs_dim": o, "action_dim": a, "batch": BATCH,
+                             "hidden": list(HIDDEN), "mixer_hidden": MIXER_HIDDEN, "flops_per_iteration": flops,
+                             "published_authors_torch_it_per_s": PUBLISHED_TORCH[s],
+                             "published_fp32_bound_it_per_s": PUBLISHED_FP32_BOUND[s],
+                             "measured_fp32_bound_it_per_s": round(peaks["float32_peak_gflops"] * 1e9 / flops["total"], 1),
+                             "omiga": {}}
+        torch_best = None
+        if with_torch:
+            per_threads = {t: summary(timings[(s, "torch", t)]) for t in thread_counts}
+            best_threads = max(thread_counts, key=lambda t: per_threads[t]["best"])
+            r["torch_reference"] = dict(per_threads[best_threads], threads=best_threads,
+                                        by_threads={str(t): v for t, v in per_threads.items()})
+            torch_best = r["torch_reference"]["best"]
+            r["torch_reference"]["gflops"] = round(torch_best * flops["total"] / 1e9, 1)
+            r["torch_reference"]["share_of_fp32_peak"] = round(torch_best * flops["total"] / 1e9 / peaks["float32_peak_gflops"], 3)
+        for d in dtypes:
+            r["omiga"][d] = {}
+            for n in seeds_batch:
+                # timings are updates/s summed over the vmapped seeds (each chunk runs chunk updates per seed).
+                total = [v * n for v in timings[(s, d, n)]]
+                m: dict[str, Any] = {"seeds": n, "compile_s": round(jax_configs[(s, d, n)].compile_s, 1),
+                                     "seed_iterations_per_s": summary(total),
+                                     "iterations_per_s_per_seed": summary([v / n for v in total])}
+                best = m["seed_iterations_per_s"]["best"]
+                m["gflops"] = round(best * flops["total"] / 1e9, 1)
+                m["share_of_fp32_peak"] = round(m["gflops"] / peaks["float32_peak_gflops"], 3)
+                m["share_of_bf16_peak"] = round(m["gflops"] / peaks["bfloat16_peak_gflops"], 3)
+                if torch_best:
+                    m["speedup_vs_torch"] = round(best / torch_best, 2)
+                    m["speedup_vs_published_torch"] = round(best / PUBLISHED_TORCH[s], 2)
+                r["omiga"][d][str(n)] = m
+        shape_results[s] = r
+
+    result = {
+        "benchmark": "omiga train_speed",
+        "date_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "args": {"shapes": shapes, "dtypes": dtypes, "seeds_batch": seeds_batch, "seconds": args.seconds,
+                 "rounds": args.rounds, "chunk": args.chunk, "batch": BATCH, "torch": with_torch},
+        "git": git_commit(),
+        "versions": {"python": platform.python_version(), "jax": jax.__version__, "jaxlib": jaxlib.__version__, "torch": torch_version if with_torch else None,
+                     "numpy": np.__version__},
+        "machine": {"cpu": cpu_model(), "cpus": os.cpu_count(), "jax_devices": [str(d) for d in jax.devices()],
+                    "torch_threads_measured": thread_counts if with_torch else None,
+                    "compile_cache": args.cache_dir or None,
+                    "env": {k: os.environ.get(k) for k in ("XLA_FLAGS", "OMP_WAIT_POLICY", "OMP_NUM_THREADS")},
+                    "load_average_1min": {"min": min(loads), "max": max(loads),
+                                          "mean": round(statistics.mean(loads), 2), "samples": len(loads)}},
+        "peaks": peaks,
+        "all_outputs_finite": finite,
+        "wall_s": {"compile_and_warmup": round(compile_done - started, 1), "total": round(time.time() - started, 1)},
+        "shapes": shape_results,
+        "notes": ("it/s = gradient updates per second; for k vmapped seeds seed_iterations_per_s counts the updates "
+                  "of all seeds. best = fastest round (machine load only slows runs down); ratios use best vs best "
+                  "of the same run. share_of_fp32_peak = analytic matmul FLOPs x it/s / the measured float32 "
+                  "matmul peak (max of torch and XLA at 1024^3). torch_reference is our re-implementation of the "
+                  "authors' update (benchmarks/torch_reference.py), measured with each thread count in "
+                  "torch_threads_measured (the best is used); published_authors_torch_it_per_s is the "
+                  "authors' own code, measured earlier on this machine (FACTS.md)."),
+    }
+    write_json_atomic(args.out, result)
+    print_table(result)
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
