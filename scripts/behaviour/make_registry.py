@@ -63,12 +63,15 @@ def behaviour_of(quality: str, selection: dict) -> dict:
     return {"trainer": t, "env_steps": f"{m} + {e}", "policies": [selection["medium"]["policy"], selection["expert"]["policy"]]}
 
 
-def save_merged(registry: dict, task: str) -> None:
-    """Write this task's entries into the registry file, keeping other tasks' entries as they are now on
-    disk (several tasks may be generated at the same time)."""
-    current = json.loads(reg.REGISTRY_FILE.read_text()) if reg.REGISTRY_FILE.exists() else {"version": 1, "tasks": {}, "datasets": {}}
-    current["datasets"] = {k: v for k, v in current["datasets"].items() if v["task"] != task}
-    current["datasets"].update({k: v for k, v in registry["datasets"].items() if v["task"] == task})
+def read_registry() -> dict:
+    return json.loads(reg.REGISTRY_FILE.read_text()) if reg.REGISTRY_FILE.exists() else {"version": 1, "tasks": {}, "datasets": {}}
+
+
+def save_merged(registry: dict, task: str, names: list[str]) -> None:
+    """Write the entries ``names`` (and the task's references) into the registry file, keeping every other
+    entry as it is now on disk (several tasks or qualities may be generated at the same time)."""
+    current = read_registry()
+    current["datasets"].update({k: registry["datasets"][k] for k in names})
     if task in registry["tasks"]:
         current["tasks"][task] = registry["tasks"][task]
     reg.save_registry(current)
@@ -80,22 +83,19 @@ def main() -> None:
     ap.add_argument("--sizes", nargs="+", default=["lite", "full"], choices=list(SIZES))
     ap.add_argument("--qualities", nargs="+", default=list(QUALITIES), choices=list(QUALITIES))
     ap.add_argument("--random-episodes", type=int, default=50)
+    ap.add_argument("--no-cards", action="store_true",
+                    help="only build and record (for builds run side by side; run --cards-only once at the end)")
     ap.add_argument("--cards-only", action="store_true",
-                    help="only rewrite the task's cards and the index from the registry and the cached datasets")
+                    help="only measure the references and rewrite the task's cards and the index from the registry "
+                         "and the cached datasets")
     args = ap.parse_args()
     task = args.task
-    if args.cards_only:
-        registry = reg.load_registry()
-        for name, entry in registry["datasets"].items():
-            if entry["task"] == task:
-                write_card(name, entry, registry["tasks"][task], load_dataset(reg.build_dataset(name, registry=registry)).episode_returns())
-        write_index(registry)
-        return
     scenario, conf = parse_task(task)
     selection = json.loads((reg.CHECKPOINT_ROOT / task / "selection.json").read_text())
-    registry = json.loads(reg.REGISTRY_FILE.read_text()) if reg.REGISTRY_FILE.exists() else {"version": 1, "tasks": {}, "datasets": {}}
+    registry = read_registry()
     built: dict[str, object] = {}
-    for size in args.sizes:
+    done: list[str] = []
+    for size in ([] if args.cards_only else args.sizes):
         recipes = recipes_for(task, selection, size)
         for quality in args.qualities:
             name = f"{task}-{quality}" + ("-lite" if size == "lite" else "")
@@ -103,11 +103,13 @@ def main() -> None:
                      "source": f"{selection['trainer']} behaviour policies of {task} (omiga scripts/behaviour)",
                      "behaviour": behaviour_of(quality, selection), "target_return": TARGETS.get(task, {}).get(quality),
                      "card": f"docs/datasets/{name}.md"}
+            if quality == "medium-expert":  # parts may have been built by another process
+                registry = read_registry()
             registry["datasets"][name] = entry
             start = time.time()
             path = reg.build_dataset(name, force=True, verify=False, registry=registry)
             seconds = time.time() - start
-            if quality == "medium-expert":  # its parts were built just before; count their time as well
+            if quality == "medium-expert":  # its parts were built before; count their time as well
                 seconds += sum(registry["datasets"][p]["build_seconds"] for p in entry["recipe"]["parts"])
             d = load_dataset(path)
             entry.update(checksum=d.checksum(), transitions=d.num_transitions, episodes=d.num_episodes,
@@ -116,7 +118,11 @@ def main() -> None:
             built[name] = d.episode_returns()
             print(f"{name}: {d.num_transitions} transitions, {d.num_episodes} episodes, return {entry['returns']['mean']:.1f} "
                   f"± {entry['returns']['std']:.1f}, {seconds:.0f} s, {entry['checksum'][:12]}", flush=True)
-            save_merged(registry, task)
+            done.append(name)
+            save_merged(registry, task, done)
+    if args.no_cards:
+        return
+    registry = read_registry()
     # normalisation references, measured in this environment
     rand = rollout(task, None, 10**9, seed=7, episodes=args.random_episodes).episode_returns()
     expert_name = f"{task}-expert" if f"{task}-expert" in registry["datasets"] else f"{task}-expert-lite"
@@ -132,7 +138,7 @@ def main() -> None:
         "behaviour": {"trainer": selection["trainer"], "expert_step": selection["expert"]["step"],
                       "medium_step": selection["medium"]["step"]},
     }
-    save_merged(registry, task)
+    save_merged(registry, task, [])
     for name, entry in registry["datasets"].items():
         if entry["task"] != task:
             continue
@@ -140,7 +146,7 @@ def main() -> None:
         if returns is None:
             returns = load_dataset(reg.build_dataset(name, registry=registry)).episode_returns()
         write_card(name, entry, registry["tasks"][task], returns)
-    write_index(json.loads(reg.REGISTRY_FILE.read_text()))
+    write_index(read_registry())
     print(json.dumps(registry["tasks"][task], indent=1))
 
 

@@ -46,6 +46,10 @@ def main() -> None:
     ap.add_argument("--expert-target", type=float, default=None,
                     help="expert = among the second half of training, the policy measured nearest this return")
     ap.add_argument("--max-step", type=int, default=None, help="ignore policy files after this step")
+    ap.add_argument("--medium-max-step", type=int, default=None,
+                    help="medium candidates only up to this step (early stopping where training oscillates)")
+    ap.add_argument("--medium-step", type=int, default=None,
+                    help="medium = this policy file (chosen from a longer evaluation), measured again here")
     ap.add_argument("--candidates", type=int, default=4)
     ap.add_argument("--episodes", type=int, default=16)
     ap.add_argument("--max-replay", type=int, default=12)
@@ -58,7 +62,10 @@ def main() -> None:
     trained = [f for f in files if headers[f].get("train_return_mean") is not None]
     expert = [f for f in files if args.expert_step is None or step_of(f) <= args.expert_step][-1]
     # medium: first crossing region of the target by training return, then measured
-    near = sorted(trained, key=lambda f: abs(headers[f]["train_return_mean"] - args.medium_target))[: args.candidates]
+    early = [f for f in trained if args.medium_max_step is None or step_of(f) <= args.medium_max_step]
+    if args.medium_step is not None:
+        early = [f for f in trained if step_of(f) == args.medium_step]
+    near = sorted(early, key=lambda f: abs(headers[f]["train_return_mean"] - args.medium_target))[: args.candidates]
     evals = {f.name: evaluate(args.task, f, args.episodes) for f in near}
     medium = min(near, key=lambda f: abs(evals[f.name]["mean"] - args.medium_target))
     expert_candidates = {}
