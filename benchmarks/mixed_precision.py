@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from omiga.train import TrainConfig, train
-from omiga.train.checkpoint import write_atomic
+from omiga.fileio import write_atomic
 
 
 def welch_t(a: np.ndarray, b: np.ndarray) -> float:

@@ -12,7 +12,6 @@ from __future__ import annotations
 import csv
 import json
 import os
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from omiga.errors import OmigaInputError
+from omiga.fileio import write_atomic
 
 # ------------------------------------------------------------------------------------------ tasks
 TASKS = {"ant-2x4": ("Ant", "2x4"), "hopper-3x1": ("Hopper", "3x1"), "halfcheetah-6x1": ("HalfCheetah", "6x1")}
@@ -128,21 +128,6 @@ def clean_obs(obs: np.ndarray, mask: np.ndarray) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- serialisation
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def to_numpy_tree(tree):
     import jax
 
@@ -153,7 +138,7 @@ def save_msgpack(path: str | os.PathLike, tree: dict[str, Any]) -> None:
     """Write a pytree of arrays / scalars / strings with flax's msgpack (no pickle), atomically."""
     from flax import serialization
 
-    atomic_write_bytes(path, serialization.msgpack_serialize(to_numpy_tree(tree)))
+    write_atomic(path, serialization.msgpack_serialize(to_numpy_tree(tree)))
 
 
 def load_msgpack(path: str | os.PathLike) -> dict[str, Any]:

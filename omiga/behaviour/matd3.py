@@ -22,9 +22,10 @@ from typing import Any
 
 import numpy as np
 
-from omiga.behaviour.common import (RunLogger, RunningMeanStd, actor_init, actor_mean, atomic_write_bytes, clean_obs,
+from omiga.behaviour.common import (RunLogger, RunningMeanStd, actor_init, actor_mean, clean_obs,
                                     load_msgpack, obs_pad_mask, parse_task, save_msgpack, save_policy, task_key)
 from omiga.errors import OmigaInputError
+from omiga.fileio import write_atomic
 
 
 @dataclass
@@ -187,7 +188,7 @@ class ReplayBuffer:
             with open(tmp, "wb") as f:
                 np.save(f, self.data[k][: self.size], allow_pickle=False)
             tmp.replace(folder / f"{k}.npy")
-        atomic_write_bytes(folder / "meta.json", json.dumps({"size": self.size, "pos": self.pos}).encode())
+        write_atomic(folder / "meta.json", json.dumps({"size": self.size, "pos": self.pos}).encode())
 
     def load(self, folder: Path) -> None:
         meta = json.loads((folder / "meta.json").read_text())

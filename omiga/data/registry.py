@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from omiga.errors import OmigaInputError
+from omiga.fileio import write_atomic
 
 PACKAGE_ROOT = Path(__file__).resolve().parents[1]
 REGISTRY_FILE = PACKAGE_ROOT / "registry" / "datasets.json"
@@ -48,9 +49,8 @@ def _load_cached(path: str, _mtime: int) -> dict[str, Any]:
 
 
 def save_registry(registry: dict[str, Any], path: str | os.PathLike | None = None) -> None:
-    from omiga.behaviour.common import atomic_write_bytes
 
-    atomic_write_bytes(Path(path) if path else REGISTRY_FILE, (json.dumps(registry, indent=1, sort_keys=True) + "\n").encode())
+    write_atomic(Path(path) if path else REGISTRY_FILE, (json.dumps(registry, indent=1, sort_keys=True) + "\n").encode())
 
 
 def dataset_names(registry: dict[str, Any] | None = None) -> list[str]:

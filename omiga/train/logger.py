@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 from tensorboardX import SummaryWriter
 
-from omiga.train.checkpoint import write_atomic
+from omiga.fileio import write_atomic
 
 
 def _truncate_csv(path: Path, last_step: int) -> None:
