@@ -107,7 +107,7 @@ def _mlp_fm_backward(dtype, res, g):
     ones = jnp.ones((g.shape[1], 2), dtype)
     for i in range(len(cast) - 1, -1, -1):
         gc = g.astype(dtype)
-        if i == len(cast) - 1:
+        if i == len(cast) - 1 or gc.dtype == g.dtype:
             dbs.append(jnp.sum(g, axis=1))
         else:  # bias gradient as a matmul with ones: the masked gradient is then written once, in dtype
             dbs.append(_dot(gc, ones, _NN)[:, 0])
