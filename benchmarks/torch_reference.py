@@ -169,3 +169,71 @@ def make_reference(num_agents: int, obs_dim: int, action_dim: int, batch_size: i
 
 def finite(metrics: dict[str, torch.Tensor]) -> bool:
     return all(math.isfinite(float(v)) for v in metrics.values())
+
+
+# ------------------------------------------------------------------------------------ benchmark worker
+def _matmul_gflops(n: int, dtype_name: str, seconds: float) -> float:
+    import time
+
+    dtype = {"float32": torch.float32, "bfloat16": torch.bfloat16}[dtype_name]
+    a, b = torch.randn(n, n).to(dtype), torch.randn(n, n).to(dtype)
+    for _ in range(3):
+        torch.mm(a, b)
+    best, end = 0.0, time.perf_counter() + seconds
+    while time.perf_counter() < end:
+        start = time.perf_counter()
+        torch.mm(a, b)
+        best = max(best, 2 * n**3 / (time.perf_counter() - start) / 1e9)
+    return best
+
+
+def serve() -> None:
+    """JSON-lines worker for ``benchmarks/train_speed.py``: one request per stdin line, one answer per line.
+
+    It runs in its own process so that libgomp keeps its default (or the caller's) OMP_WAIT_POLICY,
+    independent of the JAX process, and so that measurements can be interleaved with JAX's.
+    """
+    import json
+    import os
+    import sys
+    import time
+
+    default_threads = torch.get_num_threads()
+    steps: dict[tuple, object] = {}
+    for line in sys.stdin:
+        req = json.loads(line)
+        if req["cmd"] == "info":
+            out = {"torch": torch.__version__, "default_threads": default_threads,
+                   "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY")}
+        elif req["cmd"] == "peak":
+            torch.set_num_threads(default_threads)
+            out = {"gflops": _matmul_gflops(req["n"], req["dtype"], req["seconds"])}
+        elif req["cmd"] == "run":
+            torch.set_num_threads(req["threads"])
+            key = tuple(req["shape"])
+            if key not in steps:
+                steps[key] = make_reference(*key)[0]
+            step = steps[key]
+            metrics = step()
+            for _ in range(req.get("warmup", 3)):
+                metrics = step()
+            done, start = 0, time.perf_counter()
+            while True:
+                step()
+                done += 1
+                elapsed = time.perf_counter() - start
+                if elapsed >= req["seconds"]:
+                    break
+            out = {"it_per_s": done / elapsed, "finite": finite({k: v.detach() for k, v in metrics.items()})}
+        else:
+            out = {"error": f"unknown command {req['cmd']!r}"}
+        print(json.dumps(out), flush=True)
+
+
+if __name__ == "__main__":
+    import sys
+
+    if sys.argv[1:] == ["--serve"]:
+        serve()
+    else:
+        print("usage: python benchmarks/torch_reference.py --serve   (driven by benchmarks/train_speed.py)")

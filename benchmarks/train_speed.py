@@ -35,10 +35,6 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-# libgomp's default busy-waiting makes a 2-thread torch run collapse (to ~1 it/s) when other processes
-# compete for the cores; passive waiting keeps it at its loaded-machine speed. Must precede `import torch`.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
@@ -157,50 +153,33 @@ class JaxConfig:
         return bool(all(np.isfinite(np.asarray(v)).all() for v in metrics.values()))
 
 
-class TorchConfig:
-    def __init__(self, shape: str, threads: int):
-        from torch_reference import finite, make_reference
+class TorchWorker:
+    """The PyTorch reference in a subprocess (``torch_reference.py --serve``), driven line by line.
 
-        n, o, a = SHAPES[shape]
-        self.threads = threads
-        self.step, _ = make_reference(n, o, a, BATCH, HIDDEN, MIXER_HIDDEN)
-        self._finite = finite
+    A separate process keeps torch's OpenMP runtime at its own (default) settings and keeps the two
+    frameworks' thread pools from being resident in one process.
+    """
 
-    def warm(self) -> bool:
-        import torch
+    def __init__(self):
+        self.proc = subprocess.Popen([sys.executable, str(REPO / "benchmarks" / "torch_reference.py"), "--serve"],
+                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, cwd=REPO)
 
-        torch.set_num_threads(self.threads)
-        for _ in range(10):
-            metrics = self.step()
-        return self._finite({k: v.detach() for k, v in metrics.items()})
+    def request(self, **req: Any) -> dict[str, Any]:
+        assert self.proc.stdin is not None and self.proc.stdout is not None
+        self.proc.stdin.write(json.dumps(req) + "\n")
+        self.proc.stdin.flush()
+        line = self.proc.stdout.readline()
+        if not line:
+            raise RuntimeError("the torch reference worker exited")
+        return json.loads(line)
 
-    def measure(self, seconds: float) -> float:
-        import torch
-
-        torch.set_num_threads(self.threads)
-        return timed(self.run_once, seconds)
-
-    def run_once(self) -> int:
-        self.step()
-        return 1
+    def close(self) -> None:
+        if self.proc.stdin:
+            self.proc.stdin.close()
+        self.proc.wait(timeout=30)
 
 
 # -------------------------------------------------------------------------------------------- peak
-def torch_matmul_gflops(n: int, dtype_name: str, seconds: float) -> float:
-    import torch
-
-    dtype = {"float32": torch.float32, "bfloat16": torch.bfloat16}[dtype_name]
-    a, b = torch.randn(n, n).to(dtype), torch.randn(n, n).to(dtype)
-    for _ in range(3):
-        torch.mm(a, b)
-    best, end = 0.0, time.perf_counter() + seconds
-    while time.perf_counter() < end:
-        start = time.perf_counter()
-        torch.mm(a, b)
-        best = max(best, 2 * n**3 / (time.perf_counter() - start) / 1e9)
-    return best
-
-
 def xla_matmul_gflops(n: int, dtype_name: str, seconds: float, reps: int = 8) -> float:
     dtype = jnp.dtype(dtype_name)
     xs = jax.random.normal(jax.random.PRNGKey(0), (reps, n, n)).astype(dtype)
@@ -221,12 +200,12 @@ def xla_matmul_gflops(n: int, dtype_name: str, seconds: float, reps: int = 8) ->
     return best
 
 
-def measure_peaks(seconds: float, with_torch: bool) -> dict[str, Any]:
+def measure_peaks(seconds: float, worker: TorchWorker | None) -> dict[str, Any]:
     peaks: dict[str, Any] = {"matmul_size": 1024}
     for dtype in ("float32", "bfloat16"):
         peaks[f"xla_{dtype}_gflops"] = round(xla_matmul_gflops(1024, dtype, seconds), 1)
-        if with_torch:
-            peaks[f"torch_{dtype}_gflops"] = round(torch_matmul_gflops(1024, dtype, seconds), 1)
+        if worker is not None:
+            peaks[f"torch_{dtype}_gflops"] = round(worker.request(cmd="peak", n=1024, dtype=dtype, seconds=seconds)["gflops"], 1)
     fp32 = [peaks[k] for k in ("torch_float32_gflops", "xla_float32_gflops") if k in peaks]
     bf16 = [peaks[k] for k in ("torch_bfloat16_gflops", "xla_bfloat16_gflops") if k in peaks]
     peaks["float32_peak_gflops"] = max(fp32)
@@ -239,8 +218,8 @@ def git_commit() -> dict[str, Any]:
     def git(*args: str) -> str:
         return subprocess.run(["git", *args], cwd=REPO, capture_output=True, text=True, check=False).stdout.strip()
 
-    dirty = git("status", "--porcelain", "--", "omiga", "benchmarks")
-    return {"commit": git("rev-parse", "HEAD"), "dirty_package_or_benchmarks": bool(dirty)}
+    dirty = git("status", "--porcelain", "--untracked-files=no", "--", "omiga", "benchmarks/*.py")
+    return {"commit": git("rev-parse", "HEAD"), "uncommitted_changes_in_package_or_benchmark_code": bool(dirty)}
 
 
 def cpu_model() -> str:
@@ -276,7 +255,8 @@ def print_table(result: dict[str, Any]) -> None:
     from rich.table import Table
 
     peaks = result["peaks"]
-    table = Table(title="OMIGA update speed (iterations/s, best of rounds; x = ratio to the torch reference measured in the same run)")
+    table = Table(title="OMIGA update speed: iterations/s, best of rounds; xA (B): A = ratio to the torch reference "
+                        "measured in this run, B = ratio to the authors' published figure")
     table.add_column("shape")
     table.add_column("GFLOP/it", justify="right")
     table.add_column("torch ref (published)", justify="right")
@@ -295,7 +275,8 @@ def print_table(result: dict[str, Any]) -> None:
         for dtype in dtypes:
             for s in seeds_batch:
                 m = r["omiga"][dtype][str(s)]
-                ratio = f" x{m['speedup_vs_torch']:.2f}" if "speedup_vs_torch" in m else ""
+                ratio = (f" x{m['speedup_vs_torch']:.2f}" if "speedup_vs_torch" in m else "") + \
+                    f" ({m['seed_iterations_per_s']['best'] / PUBLISHED_TORCH[shape]:.2f})"
                 row.append(f"{m['seed_iterations_per_s']['best']:.0f}{ratio}")
         for dtype in dtypes:
             m = r["omiga"][dtype]["1"]
@@ -337,13 +318,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.cache_dir:
         jax.config.update("jax_compilation_cache_dir", args.cache_dir)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-    if with_torch:
-        import torch
-
-        torch_version = torch.__version__
-        default_threads = torch.get_num_threads()
+    worker = TorchWorker() if with_torch else None
+    if worker is not None:
+        info = worker.request(cmd="info")
+        torch_version = info["torch"]
         thread_counts = ([int(t) for t in args.torch_threads.split(",")] if args.torch_threads
-                         else sorted({default_threads, 1}, reverse=True))
+                         else sorted({info["default_threads"], 1}, reverse=True))
     loads: list[float] = [os.getloadavg()[0]]
     started = time.time()
 
@@ -354,14 +334,14 @@ def main(argv: list[str] | None = None) -> int:
     finite = {f"{s}/{d}/{n}": c.warm() for (s, d, n), c in jax_configs.items()}
     torch_configs = {}
     if with_torch:
-        torch_configs = {(s, t): TorchConfig(s, t) for s in shapes for t in thread_counts}
-        finite.update({f"{s}/torch/{t}threads": c.warm() for (s, t), c in torch_configs.items()})
+        for s in shapes:
+            for t in thread_counts:
+                finite[f"{s}/torch/{t}threads"] = worker.request(cmd="run", shape=list(SHAPES[s]), threads=t,
+                                                                 seconds=0.2, warmup=10)["finite"]
     compile_done = time.time()
 
     print("measuring matmul peaks ...", flush=True)
-    if with_torch:
-        torch.set_num_threads(default_threads)
-    peaks = measure_peaks(args.peak_seconds, with_torch)
+    peaks = measure_peaks(args.peak_seconds, worker)
     loads.append(os.getloadavg()[0])
 
     timings: dict[tuple, list[float]] = {}
@@ -370,7 +350,8 @@ def main(argv: list[str] | None = None) -> int:
         for s in shapes:
             if with_torch:
                 for t in thread_counts:
-                    timings.setdefault((s, "torch", t), []).append(torch_configs[(s, t)].measure(args.seconds))
+                    answer = worker.request(cmd="run", shape=list(SHAPES[s]), threads=t, seconds=args.seconds)
+                    timings.setdefault((s, "torch", t), []).append(answer["it_per_s"])
                     loads.append(os.getloadavg()[0])
             for d in dtypes:
                 for n in seeds_batch:
@@ -427,6 +408,7 @@ def main(argv: list[str] | None = None) -> int:
                     "torch_threads_measured": thread_counts if with_torch else None,
                     "compile_cache": args.cache_dir or None,
                     "env": {k: os.environ.get(k) for k in ("XLA_FLAGS", "OMP_WAIT_POLICY", "OMP_NUM_THREADS")},
+                    "torch_omp_wait_policy": (info["omp_wait_policy"] or "default (active)") if with_torch else None,
                     "load_average_1min": {"min": min(loads), "max": max(loads),
                                           "mean": round(statistics.mean(loads), 2), "samples": len(loads)}},
         "peaks": peaks,
@@ -441,6 +423,8 @@ def main(argv: list[str] | None = None) -> int:
                   "torch_threads_measured (the best is used); published_authors_torch_it_per_s is the "
                   "authors' own code, measured earlier on this machine (FACTS.md)."),
     }
+    if worker is not None:
+        worker.close()
     write_json_atomic(args.out, result)
     print_table(result)
     print(f"wrote {args.out}")
