@@ -35,6 +35,9 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
+if "--profile" in sys.argv[1:]:  # per-op timings need XLA:CPU's TraceMe annotations, enabled before jax starts
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_enable_xprof_traceme=true").strip()
+
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
@@ -213,6 +216,83 @@ def measure_peaks(seconds: float, worker: TorchWorker | None) -> dict[str, Any]:
     return peaks
 
 
+
+# ----------------------------------------------------------------------------------------- profile
+def _op_category(name: str, instructions: dict[str, str], computations: dict[str, list[str]]) -> str:
+    import re
+
+    if name.startswith(("ynn_fusion", "dot", "onednn", "xnn")):
+        return "matmul"
+    if name.startswith("while"):
+        return "rng loop (threefry)"
+    line = instructions.get(name, "")
+    called = re.search(r"calls=%(\S+?)[,\s]", line)
+    body = "\n".join(computations.get(called.group(1), [])) if called else ""
+    own = " ".join(re.findall(r'op_name="([^"]+)"', line))
+    op_names = " ".join(re.findall(r'op_name="([^"]+)"', line + body))
+    if "gather(" in body:
+        return "minibatch gather (+ fused consumers)"
+    if re.search(r"closed_call/(add|mul|div|sqrt|square|reduce_sum|pow|sub)\b", own) or "multiply_add" in name:
+        return "optimiser + soft target updates"
+    if "transpose(" in body or "MLP" in op_names or "Dense" in op_names:
+        return "layer elementwise + weight transposes"
+    return "losses, rng, bookkeeping"
+
+
+def profile_breakdown(config: "JaxConfig", seconds: float) -> dict[str, Any]:
+    """Per-op time of one compiled chunk from a jax.profiler trace, grouped into categories (thunks on
+    both XLA threads; their sum exceeds wall time when two run at once)."""
+    import collections
+    import re
+
+    from jax._src.lib import _profile_data
+
+    hlo = config.compiled.as_text()
+    computations: dict[str, list[str]] = {}
+    current = None
+    for line in hlo.split("\n"):
+        m = re.match(r"^(ENTRY )?%(\S+) .*\{$", line)
+        if m:
+            current = m.group(2)
+            computations[current] = []
+        elif current and line.strip() == "}":
+            current = None
+        elif current:
+            computations[current].append(line.strip())
+    instructions = {}
+    for lines in computations.values():
+        for line in lines:
+            m = re.match(r"(ROOT )?%(\S+) = ", line)
+            if m:
+                instructions[m.group(2)] = line
+    with tempfile.TemporaryDirectory() as trace_dir:
+        jax.profiler.start_trace(trace_dir)
+        updates = 0
+        start = time.perf_counter()
+        while time.perf_counter() - start < seconds:
+            updates += config.run_once()
+        wall = time.perf_counter() - start
+        jax.profiler.stop_trace()
+        files = sorted(Path(trace_dir).rglob("*.xplane.pb"))
+        data = _profile_data.ProfileData.from_file(str(files[-1]))
+    total = collections.Counter()
+    count = 0
+    for plane in data.planes:
+        for line in plane.lines:
+            if "XLAEigen" not in line.name:
+                continue
+            for event in line.events:
+                if event.name.startswith("ThunkExecutor"):
+                    continue
+                total[_op_category(event.name, instructions, computations)] += event.duration_ns
+                count += 1
+    op_time = sum(total.values())
+    per_update = updates * config.seeds
+    return {"updates": per_update, "wall_us_per_update": round(wall / per_update * 1e6, 1),
+            "op_us_per_update": round(op_time / per_update / 1e3, 1),
+            "thunks_per_update": round(count / per_update),
+            "share_of_op_time": {k: round(v / op_time, 3) for k, v in total.most_common()}}
+
 # ------------------------------------------------------------------------------------------ report
 def git_commit() -> dict[str, Any]:
     def git(*args: str) -> str:
@@ -301,6 +381,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--chunk", type=int, default=100, help="updates per compiled call (lax.scan length)")
     parser.add_argument("--peak-seconds", type=float, default=1.0, help="seconds per matmul peak measurement")
     parser.add_argument("--no-torch", action="store_true", help="skip the PyTorch reference")
+    parser.add_argument("--profile", action="store_true",
+                        help="after the timings, profile each 1-seed chunk and record where its op time goes")
     parser.add_argument("--torch-threads", default=None,
                         help="comma list of torch thread counts to measure (the best is the reference); "
                              "default: the number of CPUs and 1")
@@ -425,6 +507,13 @@ def main(argv: list[str] | None = None) -> int:
     }
     if worker is not None:
         worker.close()
+    if args.profile:
+        print("profiling ...", flush=True)
+        for s in shapes:
+            for d in dtypes:
+                config = jax_configs.get((s, d, 1))
+                if config is not None:
+                    result["shapes"][s]["omiga"][d]["1"]["profile"] = profile_breakdown(config, args.seconds)
     write_json_atomic(args.out, result)
     print_table(result)
     print(f"wrote {args.out}")
