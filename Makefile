@@ -19,7 +19,7 @@ quickstart: $(STAMP)
 		--eval-every 10000 --eval-episodes 10 --out runs/quickstart --overwrite
 
 test: $(STAMP)
-	$(PYTHON) -m pytest -q tests
+	$(PYTHON) -m pytest tests
 
 bench: $(STAMP)
 	$(PYTHON) benchmarks/train_speed.py
