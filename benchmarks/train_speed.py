@@ -377,7 +377,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--dtypes", default="float32,bfloat16", help="omiga compute dtypes")
     parser.add_argument("--seeds-batch", default="1,5", help="numbers of seeds vmapped in one chunk")
     parser.add_argument("--seconds", type=float, default=1.5, help="seconds per measurement (per config and round)")
-    parser.add_argument("--rounds", type=int, default=3, help="interleaved rounds of measurements")
+    parser.add_argument("--rounds", type=int, default=4, help="interleaved rounds of measurements")
     parser.add_argument("--chunk", type=int, default=100, help="updates per compiled call (lax.scan length)")
     parser.add_argument("--peak-seconds", type=float, default=1.0, help="seconds per matmul peak measurement")
     parser.add_argument("--no-torch", action="store_true", help="skip the PyTorch reference")
