@@ -308,18 +308,22 @@ def _with_canonical_dtypes(dataset: MultiAgentDataset) -> MultiAgentDataset:
     return dataclasses.replace(dataset, **converted)
 
 
-def load_dataset(path: str | os.PathLike, verify: bool = True) -> MultiAgentDataset:
-    """Read an omiga dataset file; raise OmigaInputError naming the file on any problem."""
-    path = Path(path)
+def open_hdf5(path: Path) -> h5py.File:
+    """Open an HDF5 file for reading; OmigaInputError naming the file if it is missing or unreadable."""
     if not path.exists():
         raise OmigaInputError(path, "no such file")
     if path.is_dir():
         raise OmigaInputError(path, "is a directory, not a dataset file")
     try:
-        f = h5py.File(path, "r")
+        return h5py.File(path, "r")
     except OSError:
         raise OmigaInputError(path, "not a readable HDF5 file (corrupt or truncated)") from None
-    with f:
+
+
+def load_dataset(path: str | os.PathLike, verify: bool = True) -> MultiAgentDataset:
+    """Read an omiga dataset file; raise OmigaInputError naming the file on any problem."""
+    path = Path(path)
+    with open_hdf5(path) as f:
         if "format_version" not in f.attrs:
             raise OmigaInputError(path, "not an omiga dataset (no 'format_version' attribute; use `omiga datasets import` for the paper's files)")
         try:

@@ -42,12 +42,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import h5py
 import numpy as np
 from numpy import dtypes
 from numpy._core import multiarray
 
-from omiga.data.format import DatasetMetadata, MultiAgentDataset, check_finite
+from omiga.data.format import DatasetMetadata, MultiAgentDataset, check_finite, open_hdf5
 from omiga.errors import OmigaInputError
 
 FORMATS = ("mamujoco-hdf5", "smac-torch")
@@ -67,13 +66,7 @@ def parse_paper_name(name: str) -> tuple[str, str, str] | None:
 
 def _read_paper_hdf5(path: Path) -> dict[str, np.ndarray]:
     """The ``s``, ``o``, ``a``, ``r``, ``d`` arrays of a paper file, checked for presence, shapes and finiteness."""
-    if not path.is_file():
-        raise OmigaInputError(path, "no such file")
-    try:
-        f = h5py.File(path, "r")
-    except OSError:
-        raise OmigaInputError(path, "not a readable HDF5 file (corrupt or truncated)") from None
-    with f:
+    with open_hdf5(path) as f:
         missing = [key for key in "soard" if key not in f]
         if missing:
             raise OmigaInputError(path, f"missing key(s) {missing} of the paper's MuJoCo layout (s, o, a, r, d)")
