@@ -9,6 +9,8 @@ MaMuJoCo's own observation factorisation when that reproduces the wrapper's obse
 
 from __future__ import annotations
 
+import contextlib
+import io
 import warnings
 from collections.abc import Sequence
 
@@ -26,7 +28,9 @@ def make_parallel_env(scenario: str, agent_conf: str, agent_obsk: int | None = 1
     """The official MaMuJoCo v1 PettingZoo parallel environment, with clear errors for bad names."""
     if scenario not in SCENARIOS:
         raise OmigaInputError("scenario", f"unknown MaMuJoCo scenario '{scenario}' (known: {', '.join(SCENARIOS)})")
-    with warnings.catch_warnings():
+    with warnings.catch_warnings(), contextlib.redirect_stderr(io.StringIO()):
+        # gymnasium-robotics prints a notice about its Adroit tasks to stderr on import; it would
+        # otherwise precede every one-line CLI error.
         warnings.simplefilter("ignore")
         from gymnasium_robotics import mamujoco_v1
 
