@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import csv
+import json
 
 import numpy as np
 import pytest
 
-from omiga.behaviour.common import load_policy
+from omiga.behaviour.common import load_msgpack, load_policy
 from omiga.errors import OmigaInputError
 
 
@@ -47,6 +48,13 @@ def test_happo_checkpoint_and_resume(tmp_path):
     assert policy.header["trainer"] == ("happo" if sequential else "mappo")
     a = policy.sample(np.zeros((2, 3, 9), np.float32), np.random.default_rng(0))
     assert a.shape == (2, 3, 1) and np.isfinite(a).all()
+
+    # a resumed run may lower its learning rate from here on (recorded), but not change its network shapes
+    with pytest.raises(OmigaInputError, match="actor_hidden"):
+        train("Hopper-3x1", out, 4096, resume=True, quiet=True, resume_overrides={"actor_hidden": (8,)})
+    train("Hopper-3x1", out, 3584, resume=True, quiet=True, resume_overrides={"actor_lr": 1e-5})
+    assert json.loads((out / "resumes.jsonl").read_text()) == {"step": 3072, "changed": {"actor_lr": [3e-4, 1e-5]}}
+    assert json.loads(load_msgpack(out / "checkpoint.msgpack")["config"])["actor_lr"] == 1e-5
 
 
 def test_matd3_checkpoint_and_resume(tmp_path):

@@ -153,6 +153,34 @@ def load_msgpack(path: str | os.PathLike) -> dict[str, Any]:
         raise OmigaInputError(path, f"unreadable checkpoint ({type(error).__name__}: corrupt or truncated)") from None
 
 
+# ------------------------------------------------------------------------------------ run configs
+#: Config fields a resumed run cannot change: they fix the shapes of the saved networks and buffers.
+FIXED_ON_RESUME = ("seed", "sequential", "num_envs", "buffer_size", "actor_hidden", "critic_hidden", "activation")
+
+
+def config_from_json(cls, text: str):
+    """A trainer config dataclass ``cls`` from its JSON form in a checkpoint (lists back to tuples)."""
+    fields = json.loads(text)
+    return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()})
+
+
+def resumed_config(stored, overrides: dict[str, Any], run: Path, step: int):
+    """The stored config of a run with ``overrides`` applied for the rest of it (e.g. a lower learning rate
+    once training nears a target level). Each change is appended to ``run/resumes.jsonl`` with the step it
+    took effect at, so a run's history stays readable."""
+    import dataclasses
+
+    changed = {k: v for k, v in overrides.items() if getattr(stored, k) != v}
+    fixed = sorted(set(changed) & set(FIXED_ON_RESUME))
+    if fixed:
+        raise OmigaInputError("--set", f"cannot change {', '.join(fixed)} when resuming (they fix the saved shapes)")
+    if not changed:
+        return stored
+    with open(run / "resumes.jsonl", "a") as f:
+        f.write(json.dumps({"step": step, "changed": {k: [getattr(stored, k), v] for k, v in changed.items()}}) + "\n")
+    return dataclasses.replace(stored, **changed)
+
+
 # ----------------------------------------------------------------------------------- policy files
 @dataclass
 class Policy:

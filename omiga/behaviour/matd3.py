@@ -22,8 +22,9 @@ from typing import Any
 
 import numpy as np
 
-from omiga.behaviour.common import (RunLogger, RunningMeanStd, actor_init, actor_mean, clean_obs,
-                                    load_msgpack, obs_pad_mask, parse_task, save_msgpack, save_policy, task_key)
+from omiga.behaviour.common import (RunLogger, RunningMeanStd, actor_init, actor_mean, clean_obs, config_from_json,
+                                    load_msgpack, obs_pad_mask, parse_task, resumed_config, save_msgpack, save_policy,
+                                    task_key)
 from omiga.errors import OmigaInputError
 from omiga.fileio import write_atomic
 
@@ -198,15 +199,8 @@ class ReplayBuffer:
         self.size, self.pos = int(meta["size"]), int(meta["pos"])
 
 
-def _config_from_json(text: str) -> MATD3Config:
-    d = json.loads(text)
-    for k in ("actor_hidden", "critic_hidden"):
-        d[k] = tuple(d[k])
-    return MATD3Config(**d)
-
-
 def train(task: str, out: str | Path, steps: int, config: MATD3Config | None = None, resume: bool = False,
-          quiet: bool = False) -> dict[str, Any]:
+          quiet: bool = False, resume_overrides: dict[str, Any] | None = None) -> dict[str, Any]:
     """Train MATD3 on a MaMuJoCo task for ``steps`` env steps; same run-folder layout as the PPO trainer
     plus ``replay/`` (the replay buffer as .npy files, written with every checkpoint, for ``resume``)."""
     import jax
@@ -222,7 +216,7 @@ def train(task: str, out: str | Path, steps: int, config: MATD3Config | None = N
         if not ckpt_path.exists():
             raise OmigaInputError("--resume", f"no checkpoint at {ckpt_path}")
         raw = load_msgpack(ckpt_path)
-        config = _config_from_json(raw["config"])
+        config = resumed_config(config_from_json(MATD3Config, raw["config"]), resume_overrides or {}, out, int(raw["step"]))
         if raw["task"] != task_key(scenario, conf):
             raise OmigaInputError("--resume", f"checkpoint is for task {raw['task']}, not {task}")
     elif ckpt_path.exists():

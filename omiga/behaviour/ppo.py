@@ -27,8 +27,8 @@ from typing import Any
 
 import numpy as np
 
-from omiga.behaviour.common import (RunLogger, RunningMeanStd, actor_init, actor_mean, clean_obs, load_msgpack, obs_pad_mask, parse_task,
-                                    save_msgpack, save_policy, task_key)
+from omiga.behaviour.common import (RunLogger, RunningMeanStd, actor_init, actor_mean, clean_obs, config_from_json, load_msgpack, obs_pad_mask, parse_task,
+                                    resumed_config, save_msgpack, save_policy, task_key)
 from omiga.errors import OmigaInputError
 
 LOG_2PI = math.log(2 * math.pi)
@@ -238,15 +238,8 @@ def _make_functions(cfg: PPOConfig, num_agents: int, obs_dim: int, state_dim: in
 
 
 # ------------------------------------------------------------------------------------------ trainer
-def _config_from_json(text: str) -> PPOConfig:
-    d = json.loads(text)
-    for k in ("actor_hidden", "critic_hidden"):
-        d[k] = tuple(d[k])
-    return PPOConfig(**d)
-
-
 def train(task: str, out: str | Path, steps: int, config: PPOConfig | None = None, resume: bool = False,
-          quiet: bool = False) -> dict[str, Any]:
+          quiet: bool = False, resume_overrides: dict[str, Any] | None = None) -> dict[str, Any]:
     """Train HAPPO / MAPPO on a MaMuJoCo task for ``steps`` env steps in total, writing into ``out``:
     ``checkpoint.msgpack`` (full state, every ``checkpoint_every`` steps and at the end), ``policies/`` (a
     policy file every ``policy_every`` steps, the start included), ``progress.csv`` and ``tb/``.
@@ -264,7 +257,7 @@ def train(task: str, out: str | Path, steps: int, config: PPOConfig | None = Non
         if not ckpt_path.exists():
             raise OmigaInputError("--resume", f"no checkpoint at {ckpt_path}")
         raw = load_msgpack(ckpt_path)
-        config = _config_from_json(raw["config"])
+        config = resumed_config(config_from_json(PPOConfig, raw["config"]), resume_overrides or {}, out, int(raw["step"]))
         if raw["task"] != task_key(scenario, conf):
             raise OmigaInputError("--resume", f"checkpoint is for task {raw['task']}, not {task}")
     elif ckpt_path.exists():

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 
 from omiga.errors import OmigaInputError
@@ -17,8 +18,9 @@ def register(subparsers) -> None:
     t.add_argument("--algo", choices=("happo", "mappo", "matd3"), default="happo")
     t.add_argument("--steps", type=int, required=True, help="total environment steps")
     t.add_argument("--out", required=True, help="run folder (checkpoint.msgpack, policies/, progress.csv, tb/)")
-    t.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
-    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--resume", action="store_true",
+                   help="continue the run in --out from its checkpoint (with --set: change e.g. a learning rate from here on)")
+    t.add_argument("--seed", type=int, default=None, help="run seed (default 0; fixed once a run exists)")
     t.add_argument("--num-envs", type=int, default=None)
     t.add_argument("--checkpoint-every", type=int, default=None, help="env steps between full checkpoints")
     t.add_argument("--policy-every", type=int, default=None, help="env steps between saved policy files")
@@ -28,15 +30,18 @@ def register(subparsers) -> None:
     t.set_defaults(func=run_train)
 
 
-def _config(args):
-    if args.algo == "matd3":
-        from omiga.behaviour.matd3 import MATD3Config as Config
-        cfg = Config()
-    else:
-        from omiga.behaviour.ppo import PPOConfig as Config
-        cfg = Config(sequential=args.algo == "happo")
-    overrides = {"seed": args.seed}
-    for name, value in (("num_envs", args.num_envs), ("checkpoint_every", args.checkpoint_every),
+def _default_config(algo: str):
+    if algo == "matd3":
+        from omiga.behaviour.matd3 import MATD3Config
+        return MATD3Config()
+    from omiga.behaviour.ppo import PPOConfig
+    return PPOConfig(sequential=algo == "happo")
+
+
+def _overrides(args, cfg) -> dict:
+    """The config fields given on the command line (``--set`` and the named flags), checked against ``cfg``."""
+    overrides = {}
+    for name, value in (("seed", args.seed), ("num_envs", args.num_envs), ("checkpoint_every", args.checkpoint_every),
                         ("policy_every", args.policy_every)):
         if value is not None:
             overrides[name] = value
@@ -51,19 +56,21 @@ def _config(args):
         except json.JSONDecodeError:
             value = v
         overrides[k] = tuple(value) if isinstance(value, list) else value
-    for k, v in overrides.items():
-        setattr(cfg, k, v)
-    return cfg
+    return overrides
 
 
 def run_train(args) -> int:
     if args.steps <= 0:
         raise OmigaInputError("--steps", f"must be > 0, got {args.steps}")
-    cfg = None if args.resume else _config(args)
+    cfg = _default_config(args.algo)
+    overrides = _overrides(args, cfg)
     if args.algo == "matd3":
         from omiga.behaviour.matd3 import train
     else:
         from omiga.behaviour.ppo import train
-    result = train(args.task, args.out, args.steps, cfg, resume=args.resume, quiet=args.quiet)
+    if args.resume:
+        result = train(args.task, args.out, args.steps, resume=True, quiet=args.quiet, resume_overrides=overrides)
+    else:
+        result = train(args.task, args.out, args.steps, dataclasses.replace(cfg, **overrides), quiet=args.quiet)
     print(json.dumps(result))
     return 0
