@@ -62,3 +62,24 @@ def test_leading_fraction_takes_whole_episodes():
         leading_fraction(d, 0)
     with pytest.raises(OmigaInputError):
         run_recipe("hopper-3x1", {"kind": "nope"}, reg.CHECKPOINT_ROOT, "", "", lambda n: None)
+
+
+def test_round_robin_order_keeps_each_copy_in_turn():
+    """Round-robin keeps copy 0's first episode, copy 1's first, ..., then every copy's second: the same
+    episodes the environment copies produced, but not only the ones that happened to finish first."""
+    policy = load_policy(reg.CHECKPOINT_ROOT / "hopper-3x1/replay/step_000024576.policy.msgpack")
+    rr = rollout("hopper-3x1", policy, 10**9, seed=4, num_envs=4, episodes=6, episode_order="round-robin")
+    again = rollout("hopper-3x1", policy, 10**9, seed=4, num_envs=4, episodes=6, episode_order="round-robin")
+    finished = rollout("hopper-3x1", policy, 10**9, seed=4, num_envs=4, episodes=60)
+    assert rr.num_episodes == 6 and rr.checksum() == again.checksum()
+    rr.validate()
+    # each kept episode is one the copies really produced (same returns and lengths as in finish order) ...
+    produced = {(int(n), round(float(r), 4)) for n, r in zip(finished.episode_lengths, finished.episode_returns())}
+    kept = [(int(n), round(float(r), 4)) for n, r in zip(rr.episode_lengths, rr.episode_returns())]
+    assert set(kept) <= produced
+    # ... and a longer round-robin rollout extends a shorter one: what is kept does not depend on when it stops
+    first_of_copies = rollout("hopper-3x1", policy, 10**9, seed=4, num_envs=4, episodes=4, episode_order="round-robin")
+    assert kept[:4] == [(int(n), round(float(r), 4)) for n, r in
+                        zip(first_of_copies.episode_lengths, first_of_copies.episode_returns())]
+    with pytest.raises(OmigaInputError, match="episode_order"):
+        rollout("hopper-3x1", policy, 10, seed=0, episode_order="shortest")

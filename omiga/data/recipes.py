@@ -2,12 +2,17 @@
 
 A recipe is a small JSON object (stored in ``omiga/registry/datasets.json``):
 
-``{"kind": "rollout", "policy": P, "transitions": T, "seed": s}``
+``{"kind": "rollout", "policy": P, "transitions": T, "seed": s[, "episode_order": o]}``
     T transitions (whole episodes; the episode that crosses T is kept) of policy file P, actions sampled
     from its stochastic policy. ``"policy": null`` = uniform random actions.
-``{"kind": "replay", "policies": [{"policy": P_j, "fraction": f_j}, ...], "transitions": T, "seed": s}``
+``{"kind": "replay", "policies": [{"policy": P_j, "fraction": f_j}, ...], "transitions": T, "seed": s[, "episode_order": o]}``
     medium-replay: policy j contributes ``round(f_j * T)`` transitions (rollout seed ``s + 1000 j``), in
     training order; ``f_j`` is the share of the training steps that policy j's stretch of training collected.
+
+``episode_order`` says which finished episodes of the parallel environment copies are kept:
+``"round-robin"`` (every copy's first episode, then every copy's second, ...) keeps episode lengths unbiased
+even for a few episodes; ``"finish"`` (the default, the order episodes finished in) favours short episodes
+when a rollout holds only a few per copy, and stays for the recipes recorded with it.
 ``{"kind": "concat", "parts": [name, ...]}``
     the named registry datasets joined episode-wise (medium-expert = medium + expert).
 ``{"kind": "mix", "parts": [a, b], "fraction": 0.5}``
@@ -15,7 +20,7 @@ A recipe is a small JSON object (stored in ``omiga/registry/datasets.json``):
 
 Determinism: environment copy e is reset with ``seed + e`` (later resets continue the copy's own RNG),
 action noise comes from ``numpy.random.default_rng(seed)``, policies are evaluated in float64 numpy, and
-finished episodes are kept in (finish step, copy index) order. The same policy file and seed therefore
+finished episodes are kept in a fixed order (see ``episode_order``). The same policy file and seed therefore
 give the same dataset and checksum on the same platform.
 """
 
@@ -35,15 +40,18 @@ DEFAULT_ROLLOUT_ENVS = 16
 
 def rollout(task: str, policy, transitions: int, seed: int, num_envs: int = DEFAULT_ROLLOUT_ENVS,
             quality: str = "", source: str = "", extra: dict[str, Any] | None = None,
-            progress: Callable[[int], None] | None = None, episodes: int | None = None) -> MultiAgentDataset:
+            progress: Callable[[int], None] | None = None, episodes: int | None = None,
+            episode_order: str = "finish") -> MultiAgentDataset:
     """Roll ``policy`` (a :class:`omiga.behaviour.common.Policy`, or None for uniform random actions) out
     on ``task`` until at least ``transitions`` transitions of finished episodes are collected (or, with
-    ``episodes``, until that many episodes are finished, whichever comes first)."""
+    ``episodes``, until that many episodes are finished, whichever comes first), in ``episode_order``."""
     from omiga.behaviour.common import clean_obs, obs_pad_mask, parse_task
     from omiga.envs.mamujoco import MaMuJoCoVecEnv
 
     if transitions <= 0:
         raise OmigaInputError("transitions", f"must be > 0, got {transitions}")
+    if episode_order not in ("finish", "round-robin"):
+        raise OmigaInputError("episode_order", f"must be 'finish' or 'round-robin', got '{episode_order}'")
     scenario, conf = parse_task(task)
     env = MaMuJoCoVecEnv(scenario, conf, num_envs)
     spec = env.spec
@@ -58,7 +66,22 @@ def rollout(task: str, policy, transitions: int, seed: int, num_envs: int = DEFA
     obs = clean_obs(obs, pad)
     cur: list[dict[str, list]] = [{k: [] for k in ("state", "obs", "actions", "reward")} for _ in range(E)]
     done_eps: list[dict[str, Any]] = []
-    collected = 0
+    per_copy: list[list[dict[str, Any]]] = [[] for _ in range(E)]  # round-robin: each copy's episodes in order
+    collected = finished = 0
+
+    def round_robin_prefix() -> list[dict[str, Any]] | None:
+        """The round-robin episodes reaching the budget, or None while one of them is still running."""
+        kept, total = [], 0
+        for k in range(max(len(eps) for eps in per_copy) + 1):
+            for eps in per_copy:
+                if k >= len(eps):
+                    return None
+                kept.append(eps[k])
+                total += len(eps[k]["reward"])
+                if total >= transitions or (episodes is not None and len(kept) >= episodes):
+                    return kept
+        return None
+
     try:
         while collected < transitions and (episodes is None or len(done_eps) < episodes):
             if policy is None:
@@ -71,17 +94,25 @@ def rollout(task: str, policy, transitions: int, seed: int, num_envs: int = DEFA
                 c = cur[e]
                 c["state"].append(state[e]); c["obs"].append(obs[e]); c["actions"].append(a[e]); c["reward"].append(res.reward[e])
                 if res.terminal[e] or res.truncated[e]:
-                    done_eps.append({"state": np.stack(c["state"]), "obs": np.stack(c["obs"]), "actions": np.stack(c["actions"]),
-                                     "reward": np.asarray(c["reward"], np.float32), "terminal": bool(res.terminal[e]),
-                                     "final_state": res.final_state[e].copy(),
-                                     "final_obs": clean_obs(res.final_obs[e], pad)})
-                    collected += len(c["reward"])
-                    if progress is not None:
-                        progress(len(c["reward"]))
+                    episode = {"state": np.stack(c["state"]), "obs": np.stack(c["obs"]), "actions": np.stack(c["actions"]),
+                               "reward": np.asarray(c["reward"], np.float32), "terminal": bool(res.terminal[e]),
+                               "final_state": res.final_state[e].copy(), "final_obs": clean_obs(res.final_obs[e], pad)}
                     cur[e] = {k: [] for k in cur[e]}
+                    if progress is not None:
+                        progress(len(episode["reward"]))
+                    if episode_order == "round-robin":
+                        per_copy[e].append(episode)
+                        finished += len(episode["reward"])
+                        continue
+                    done_eps.append(episode)
+                    collected += len(episode["reward"])
                     if collected >= transitions or (episodes is not None and len(done_eps) >= episodes):
                         break
             obs, state = clean_obs(res.obs, pad), res.state
+            enough = finished >= transitions or (episodes is not None and sum(map(len, per_copy)) >= episodes)
+            if episode_order == "round-robin" and enough and (kept := round_robin_prefix()) is not None:
+                done_eps = kept
+                break
     finally:
         env.close()
     lengths = np.array([len(ep["reward"]) for ep in done_eps], np.int64)
@@ -132,10 +163,11 @@ def run_recipe(task: str, recipe: dict[str, Any], policy_root: Path, quality: st
 
     kind = recipe.get("kind")
     extra = {"recipe": recipe}
+    order = recipe.get("episode_order", "finish")
     if kind == "rollout":
         policy = None if recipe["policy"] is None else load_policy(policy_root / recipe["policy"])
         return rollout(task, policy, int(recipe["transitions"]), int(recipe["seed"]), quality=quality, source=source,
-                       extra=extra, progress=progress)
+                       extra=extra, progress=progress, episode_order=order)
     if kind == "replay":
         total, seed = int(recipe["transitions"]), int(recipe["seed"])
         parts = []
@@ -144,7 +176,7 @@ def run_recipe(task: str, recipe: dict[str, Any], policy_root: Path, quality: st
             if n <= 0:
                 continue
             parts.append(rollout(task, load_policy(policy_root / item["policy"]), n, seed + 1000 * j,
-                                 quality=quality, source=source, progress=progress))
+                                 quality=quality, source=source, progress=progress, episode_order=order))
         meta = parts[0].metadata
         meta.extra = extra
         return concatenate(parts, meta)
