@@ -83,3 +83,23 @@ def test_round_robin_order_keeps_each_copy_in_turn():
                         zip(first_of_copies.episode_lengths, first_of_copies.episode_returns())]
     with pytest.raises(OmigaInputError, match="episode_order"):
         rollout("hopper-3x1", policy, 10, seed=0, episode_order="shortest")
+
+
+def test_cached_mix_is_rebuilt_when_a_part_changes(tmp_path):
+    def rollout_entry(seed):
+        return {"task": "hopper-3x1", "quality": "medium", "size": "lite", "checksum": None,
+                "recipe": {"kind": "rollout", "policy": POLICY, "transitions": 300, "seed": seed}}
+
+    registry = {"version": 1, "tasks": {}, "datasets": {"hopper-3x1-medium": rollout_entry(1),
+                                                        "hopper-3x1-expert": rollout_entry(2)}}
+    for name in ("hopper-3x1-medium", "hopper-3x1-expert"):
+        path = reg.build_dataset(name, registry=registry, out_dir=tmp_path, quiet=True)
+        registry["datasets"][name]["checksum"] = load_dataset(path).checksum()
+    mix = "hopper-3x1-mix-medium+expert"
+    first = load_dataset(reg.build_dataset(mix, registry=registry, out_dir=tmp_path, quiet=True)).checksum()
+    assert load_dataset(reg.build_dataset(mix, registry=registry, out_dir=tmp_path, quiet=True)).checksum() == first
+    # a new registry version of a part (new recipe and checksum) must not leave the old mix in use
+    registry["datasets"]["hopper-3x1-expert"] = rollout_entry(3)
+    path = reg.build_dataset("hopper-3x1-expert", registry=registry, out_dir=tmp_path, force=True, quiet=True)
+    registry["datasets"]["hopper-3x1-expert"]["checksum"] = load_dataset(path).checksum()
+    assert load_dataset(reg.build_dataset(mix, registry=registry, out_dir=tmp_path, quiet=True)).checksum() != first

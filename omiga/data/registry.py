@@ -116,14 +116,23 @@ def _allow_mismatch() -> bool:
     return os.environ.get("OMIGA_ALLOW_CHECKSUM_MISMATCH", "") not in ("", "0")
 
 
-def _stored_checksum(path: Path) -> str | None:
+def _stored_attrs(path: Path) -> tuple[str | None, dict[str, Any]]:
+    """The checksum and the recipe stored in a built dataset file (None, {} if unreadable)."""
     import h5py
 
     try:
         with h5py.File(path, "r") as f:
-            return str(f.attrs.get("checksum", ""))
-    except OSError:
-        return None
+            meta = json.loads(f.attrs.get("metadata", "{}"))
+            return str(f.attrs.get("checksum", "")), meta.get("extra", {}).get("recipe", {})
+    except (OSError, ValueError):
+        return None, {}
+
+
+def _is_current(path: Path, expected: str | None, recipe: dict[str, Any]) -> bool:
+    """A cached file can be used: its checksum is the registry's, or (mixes, which have no registry
+    checksum) it was made from the same recipe, the parts' checksums included."""
+    checksum, stored_recipe = _stored_attrs(path)
+    return checksum == expected if expected is not None else stored_recipe == recipe
 
 
 def build_dataset(name: str, force: bool = False, verify: bool = True, quiet: bool = False,
@@ -141,15 +150,18 @@ def build_dataset(name: str, force: bool = False, verify: bool = True, quiet: bo
     path = out_dir / f"{name}.h5"
     mix = parse_mix(name, registry)
     if mix is not None:
-        entry = {"task": registry["datasets"][mix[0]]["task"], "quality": f"mix:{registry['datasets'][mix[0]]['quality']}+{registry['datasets'][mix[1]]['quality']}",
-                 "recipe": {"kind": "mix", "parts": list(mix), "fraction": 0.5}, "checksum": None, "source": "mix of registry datasets"}
+        parts = [registry["datasets"][part] for part in mix]
+        entry = {"task": parts[0]["task"], "quality": f"mix:{parts[0]['quality']}+{parts[1]['quality']}",
+                 "recipe": {"kind": "mix", "parts": list(mix), "fraction": 0.5,
+                            "part_checksums": [part.get("checksum") for part in parts]},
+                 "checksum": None, "source": "mix of registry datasets"}
     elif name in registry["datasets"]:
         entry = registry["datasets"][name]
     else:
         raise OmigaInputError(name, f"unknown dataset (known: {', '.join(dataset_names(registry)) or 'none'}; "
                                     f"mixes: <task>-mix-<quality>+<quality>[-lite]; or give a path to an .h5 file)")
     expected = entry.get("checksum")
-    if path.exists() and not force and (expected is None or _stored_checksum(path) == expected):
+    if path.exists() and not force and _is_current(path, expected, entry["recipe"]):
         return path
 
     def load_part(part: str):
