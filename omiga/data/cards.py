@@ -55,6 +55,7 @@ def card_markdown(name: str, entry: dict[str, Any], task_refs: dict[str, Any], h
         "|---|---|",
         f"| behaviour algorithm | {b.get('trainer', '-')} |",
         f"| behaviour env steps | {b.get('env_steps', '-')} |",
+        f"| behaviour run | {'; '.join(b.get('runs', [])) or '-'} |",
         f"| recipe | {how} |",
         f"| transitions | {entry['transitions']:,} |",
         f"| episodes | {entry['episodes']:,} |",

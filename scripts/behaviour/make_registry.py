@@ -37,30 +37,45 @@ SEEDS = {"expert": 1, "medium": 2, "medium-replay": 3}
 QUALITIES = ("expert", "medium", "medium-replay", "medium-expert")
 
 
-def recipes_for(task: str, selection: dict, size: str) -> dict[str, dict]:
+def recipes_for(task: str, selection: dict, size: str, episode_order: str) -> dict[str, dict]:
     n = SIZES[size]
     suffix = "-lite" if size == "lite" else ""
     seed_offset = 100 if size == "lite" else 0
     mr_n = n  # same size as the other qualities; the policies keep the proportions training collected them in
+    # "finish" is the default of a recipe without the key (the first Ant, expert and HalfCheetah builds)
+    order = {} if episode_order == "finish" else {"episode_order": episode_order}
     return {
-        "expert": {"kind": "rollout", "policy": selection["expert"]["policy"], "transitions": n, "seed": SEEDS["expert"] + seed_offset},
-        "medium": {"kind": "rollout", "policy": selection["medium"]["policy"], "transitions": n, "seed": SEEDS["medium"] + seed_offset},
+        "expert": {"kind": "rollout", "policy": selection["expert"]["policy"], "transitions": n,
+                   "seed": SEEDS["expert"] + seed_offset, **order},
+        "medium": {"kind": "rollout", "policy": selection["medium"]["policy"], "transitions": n,
+                   "seed": SEEDS["medium"] + seed_offset, **order},
         "medium-replay": {"kind": "replay", "transitions": mr_n, "seed": SEEDS["medium-replay"] + seed_offset,
-                          "policies": [{"policy": r["policy"], "fraction": r["fraction"]} for r in selection["replay"]]},
+                          "policies": [{"policy": r["policy"], "fraction": r["fraction"]} for r in selection["replay"]], **order},
         "medium-expert": {"kind": "concat", "parts": [f"{task}-medium{suffix}", f"{task}-expert{suffix}"]},
     }
+
+
+def run_description(selection: dict, expert: bool) -> str:
+    """The run a policy came from (its folder name) and the config changes made during it."""
+    record = selection["expert"] if expert else selection
+    text = Path(record.get("run", selection["run"])).name
+    changes = [f"at step {c['step']}: " + ", ".join(f"{k} {old} -> {new}" for k, (old, new) in c["changed"].items())
+               for c in record.get("training_changes", [])]
+    return text + (f" ({'; '.join(changes)})" if changes else "")
 
 
 def behaviour_of(quality: str, selection: dict) -> dict:
     t = selection["trainer"]
     e, m = selection["expert"]["step"], selection["medium"]["step"]
+    expert_run, medium_run = run_description(selection, expert=True), run_description(selection, expert=False)
     if quality == "expert":
-        return {"trainer": t, "env_steps": e, "policies": [selection["expert"]["policy"]]}
+        return {"trainer": t, "env_steps": e, "policies": [selection["expert"]["policy"]], "runs": [expert_run]}
     if quality == "medium":
-        return {"trainer": t, "env_steps": m, "policies": [selection["medium"]["policy"]]}
+        return {"trainer": t, "env_steps": m, "policies": [selection["medium"]["policy"]], "runs": [medium_run]}
     if quality == "medium-replay":
-        return {"trainer": t, "env_steps": f"0-{m}", "policies": [r["policy"] for r in selection["replay"]]}
-    return {"trainer": t, "env_steps": f"{m} + {e}", "policies": [selection["medium"]["policy"], selection["expert"]["policy"]]}
+        return {"trainer": t, "env_steps": f"0-{m}", "policies": [r["policy"] for r in selection["replay"]], "runs": [medium_run]}
+    return {"trainer": t, "env_steps": f"{m} + {e}", "policies": [selection["medium"]["policy"], selection["expert"]["policy"]],
+            "runs": list(dict.fromkeys([medium_run, expert_run]))}
 
 
 def read_registry() -> dict:
@@ -83,6 +98,8 @@ def main() -> None:
     ap.add_argument("--sizes", nargs="+", default=["lite", "full"], choices=list(SIZES))
     ap.add_argument("--qualities", nargs="+", default=list(QUALITIES), choices=list(QUALITIES))
     ap.add_argument("--random-episodes", type=int, default=50)
+    ap.add_argument("--episode-order", choices=("round-robin", "finish"), default="round-robin",
+                    help="which finished episodes of the parallel env copies a rollout keeps (omiga.data.recipes)")
     ap.add_argument("--no-cards", action="store_true",
                     help="only build and record (for builds run side by side; run --cards-only once at the end)")
     ap.add_argument("--cards-only", action="store_true",
@@ -96,7 +113,7 @@ def main() -> None:
     built: dict[str, object] = {}
     done: list[str] = []
     for size in ([] if args.cards_only else args.sizes):
-        recipes = recipes_for(task, selection, size)
+        recipes = recipes_for(task, selection, size, args.episode_order)
         for quality in args.qualities:
             name = f"{task}-{quality}" + ("-lite" if size == "lite" else "")
             entry = {"task": task, "quality": quality, "size": size, "recipe": recipes[quality], "checksum": None,
@@ -142,10 +159,13 @@ def main() -> None:
     for name, entry in registry["datasets"].items():
         if entry["task"] != task:
             continue
+        if entry["quality"] in QUALITIES:  # provenance follows the current selection (rebuilt or not)
+            entry["behaviour"] = behaviour_of(entry["quality"], selection)
         returns = built.get(name)
         if returns is None:
             returns = load_dataset(reg.build_dataset(name, registry=registry)).episode_returns()
         write_card(name, entry, registry["tasks"][task], returns)
+    save_merged(registry, task, [n for n, e in registry["datasets"].items() if e["task"] == task])
     write_index(read_registry())
     print(json.dumps(registry["tasks"][task], indent=1))
 
