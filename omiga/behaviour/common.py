@@ -13,7 +13,7 @@ import csv
 import json
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -168,8 +168,6 @@ def resumed_config(stored, overrides: dict[str, Any], run: Path, step: int):
     """The stored config of a run with ``overrides`` applied for the rest of it (e.g. a lower learning rate
     once training nears a target level). Each change is appended to ``run/resumes.jsonl`` with the step it
     took effect at, so a run's history stays readable."""
-    import dataclasses
-
     changed = {k: v for k, v in overrides.items() if getattr(stored, k) != v}
     fixed = sorted(set(changed) & set(FIXED_ON_RESUME))
     if fixed:
@@ -178,7 +176,7 @@ def resumed_config(stored, overrides: dict[str, Any], run: Path, step: int):
         return stored
     with open(run / "resumes.jsonl", "a") as f:
         f.write(json.dumps({"step": step, "changed": {k: [getattr(stored, k), v] for k, v in changed.items()}}) + "\n")
-    return dataclasses.replace(stored, **changed)
+    return replace(stored, **changed)
 
 
 # ----------------------------------------------------------------------------------- policy files

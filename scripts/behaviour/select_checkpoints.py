@@ -29,8 +29,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from omiga.behaviour.common import clean_obs, load_policy, obs_pad_mask, parse_task  # noqa: E402
-from omiga.envs.mamujoco import MaMuJoCoVecEnv  # noqa: E402
+from omiga.behaviour.common import load_policy  # noqa: E402
+from omiga.data.recipes import rollout  # noqa: E402
 from omiga.data.registry import CHECKPOINT_ROOT  # noqa: E402
 
 
@@ -39,27 +39,10 @@ def step_of(path: Path) -> int:
 
 
 def first_episodes(task: str, path: Path, episodes: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """Returns and lengths of the first episode of each of ``episodes`` environment copies (stochastic policy).
-    Unlike "the first N episodes to finish", this is not biased towards short episodes."""
-    policy = load_policy(path)
-    scenario, conf = parse_task(task)
-    env = MaMuJoCoVecEnv(scenario, conf, episodes)
-    pad = obs_pad_mask(env.spec.obs_sizes, env.spec.obs_dim)
-    act_mask = np.arange(env.spec.action_dim)[None, :] < np.asarray(env.spec.action_sizes)[:, None]
-    rng = np.random.default_rng(seed)
-    returns, lengths, running = np.zeros(episodes), np.zeros(episodes, np.int64), np.ones(episodes, bool)
-    obs, _, _ = env.reset(seed=seed)
-    try:
-        while running.any():
-            a = np.where(act_mask, np.clip(policy.sample(clean_obs(obs, pad), rng), -1.0, 1.0), 0.0)
-            res = env.step(a.astype(np.float32))
-            returns += np.where(running, res.reward, 0.0)
-            lengths += running
-            running &= ~(res.terminal | res.truncated)
-            obs = res.obs
-    finally:
-        env.close()
-    return returns, lengths
+    """Returns and lengths of the first episode of each of ``episodes`` environment copies (stochastic policy):
+    a round-robin rollout of one episode per copy, so not biased towards short episodes."""
+    d = rollout(task, load_policy(path), 10**9, seed, num_envs=episodes, episodes=episodes, episode_order="round-robin")
+    return d.episode_returns(), d.episode_lengths
 
 
 def evaluate(task: str, path: Path, episodes: int, seed: int = 4242) -> dict:
