@@ -76,7 +76,8 @@ def run_train(args: argparse.Namespace) -> int:
           f"at {result.steps_per_second:.0f} it/s per seed; run folder: {result.out_dir}")
     print(f"dataset behaviour return: {behaviour['mean']:.1f} +- {behaviour['std']:.1f}")
     if result.final_returns is not None:
-        _print_returns(result.final_returns, summary["final"].get("normalised_score"), list(config.seeds))
+        _print_returns(result.final_returns, summary["final"].get("normalised_score"), list(config.seeds),
+                       summary["final"].get("win_rate"))
     return 0
 
 
@@ -89,11 +90,14 @@ def remove_run(out: Path) -> None:
     shutil.rmtree(out / "tb", ignore_errors=True)
 
 
-def _print_returns(returns: np.ndarray, scores: list[float] | None, seeds: list[int]) -> None:
+def _print_returns(returns: np.ndarray, scores: list[float] | None, seeds: list[int],
+                   win_rates: list[float] | None = None) -> None:
     for i, seed in enumerate(seeds):
         score = f", normalised score {scores[i]:.1f}" if scores else ""
-        print(f"seed {seed}: return {returns[i].mean():.1f} +- {returns[i].std():.1f} over {returns.shape[1]} episodes{score}")
-    print(f"mean over seeds: return {returns.mean(axis=1).mean():.1f} +- {returns.mean(axis=1).std():.1f}")
+        wins = f", win rate {100 * win_rates[i]:.0f}%" if win_rates else ""
+        print(f"seed {seed}: return {returns[i].mean():.1f} +- {returns[i].std():.1f} over {returns.shape[1]} episodes{score}{wins}")
+    wins = f", win rate {100 * np.mean(win_rates):.0f}%" if win_rates else ""
+    print(f"mean over seeds: return {returns.mean(axis=1).mean():.1f} +- {returns.mean(axis=1).std():.1f}{wins}")
 
 
 def run_eval(args: argparse.Namespace) -> int:
@@ -110,5 +114,5 @@ def run_eval(args: argparse.Namespace) -> int:
                           **({"normalised_score": scores} if scores else {})}))
     else:
         print(f"{run['algo']} checkpoint at step {run['step']}:")
-        _print_returns(result.returns, scores, run["train"]["seeds"])
+        _print_returns(result.returns, scores, run["train"]["seeds"], result.summary().get("win_rate"))
     return 0

@@ -3,7 +3,8 @@
 The copies of one :class:`~omiga.envs.base.VecEnv` are laid out seed-major ([S * episodes]); episode j
 of every seed starts from the same environment seed, so seeds are compared on common starts. Actions
 are the learner's deterministic ones (tanh(mean) / greedy over available actions), computed for all
-seeds in one jitted call per environment step.
+seeds in one jitted call per environment step. Where the environment reports ``info["won"]`` (SMAX,
+SMAC) the result also holds which episodes were won, and the summary a win rate.
 """
 
 from __future__ import annotations
@@ -27,10 +28,14 @@ EnvFactory = Callable[[int], VecEnv]
 class EvaluationResult:
     returns: np.ndarray   # [S, episodes] undiscounted team returns
     lengths: np.ndarray   # [S, episodes]
+    wins: np.ndarray | None = None  # [S, episodes] bool, where the environment reports battles won
 
     def summary(self) -> dict[str, list[float]]:
-        return {"return_mean": self.returns.mean(axis=1).tolist(), "return_std": self.returns.std(axis=1).tolist(),
-                "length_mean": self.lengths.mean(axis=1).tolist()}
+        out = {"return_mean": self.returns.mean(axis=1).tolist(), "return_std": self.returns.std(axis=1).tolist(),
+               "length_mean": self.lengths.mean(axis=1).tolist()}
+        if self.wins is not None:
+            out["win_rate"] = self.wins.mean(axis=1).tolist()
+        return out
 
 
 class Evaluator:
@@ -71,15 +76,19 @@ class Evaluator:
         total = np.zeros(env.num_envs)
         length = np.zeros(env.num_envs, np.int64)
         active = np.ones(env.num_envs, bool)
+        wins: np.ndarray | None = None
         while active.any():
             split = lambda x: None if x is None else jnp.asarray(x).reshape(num_seeds, E, *x.shape[1:])
             actions = np.asarray(act(policy_params, split(obs), split(state), split(avail)))
             result = env.step(actions.reshape(env.num_envs, *actions.shape[2:]), active)
             total += np.where(active, result.reward, 0.0)
             length += active
+            if "won" in result.info:
+                wins = (np.zeros(env.num_envs, bool) if wins is None else wins) | (active & result.info["won"])
             active &= ~(result.terminal | result.truncated)
             obs, state, avail = result.obs, result.state, result.avail
-        return EvaluationResult(returns=total.reshape(num_seeds, E), lengths=length.reshape(num_seeds, E))
+        return EvaluationResult(returns=total.reshape(num_seeds, E), lengths=length.reshape(num_seeds, E),
+                                wins=None if wins is None else wins.reshape(num_seeds, E))
 
     def close(self) -> None:
         if self._env is not None:

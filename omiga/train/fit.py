@@ -25,7 +25,7 @@ from omiga.data.format import MultiAgentDataset
 from omiga.errors import OmigaInputError
 from omiga.progress import progress_bar
 from omiga.train.checkpoint import read_checkpoint, restore_state, save_checkpoint
-from omiga.train.evaluate import Evaluator
+from omiga.train.evaluate import EvaluationResult, Evaluator
 from omiga.train.logger import RunLogger
 from omiga.train.loop import init_states, make_train_chunk, seed_keys
 from omiga.train.sampler import to_device
@@ -82,11 +82,14 @@ class FitResult:
     state: Any = None
 
 
-def _history_entry(step: int, returns: np.ndarray, score_fn: Callable[[np.ndarray], np.ndarray] | None) -> dict[str, Any]:
+def _history_entry(step: int, result: EvaluationResult, score_fn: Callable[[np.ndarray], np.ndarray] | None) -> dict[str, Any]:
+    returns = result.returns
     entry: dict[str, Any] = {"step": step, "return_mean": returns.mean(axis=1).tolist(),
                              "return_std": returns.std(axis=1).tolist()}
     if score_fn is not None:
         entry["normalised_score"] = score_fn(returns).mean(axis=1).tolist()
+    if result.wins is not None:
+        entry["win_rate"] = result.wins.mean(axis=1).tolist()
     return entry
 
 
@@ -140,7 +143,7 @@ def fit(learner: Learner, dataset: MultiAgentDataset, config: TrainConfig, evalu
     logger = RunLogger(out_dir, list(config.seeds), resume_step=step if resume else None, tensorboard=config.tensorboard)
     chunk = config.chunk_size()
     train_chunk = make_train_chunk(learner, config.batch_size, chunk)
-    final_returns = None
+    final_evaluation: EvaluationResult | None = None
     bar = progress_bar(config.steps, unit="it", initial=step, disable=not config.progress, dynamic_ncols=True)
     started, start_step = time.perf_counter(), step
     train_seconds, since_log, steps_since_log = 0.0, 0.0, 0
@@ -158,13 +161,13 @@ def fit(learner: Learner, dataset: MultiAgentDataset, config: TrainConfig, evalu
                 since_log, steps_since_log = 0.0, 0
             is_last = step == config.steps
             if evaluator is not None and ((config.eval_every and step % config.eval_every == 0) or is_last):
-                returns = evaluator.evaluate(learner, jax.vmap(learner.policy_params)(states)).returns
-                entry = _history_entry(step, returns, score_fn)
-                history.append(entry)
-                logger.log_evaluation(step, returns, None if score_fn is None else score_fn(returns))
+                evaluation = evaluator.evaluate(learner, jax.vmap(learner.policy_params)(states))
+                returns = evaluation.returns
+                history.append(_history_entry(step, evaluation, score_fn))
+                logger.log_evaluation(step, returns, None if score_fn is None else score_fn(returns), evaluation.wins)
                 bar.set_postfix(ret=f"{np.mean(returns):.1f}")
                 if is_last:
-                    final_returns = returns
+                    final_evaluation = evaluation
             if step % config.checkpoint_every == 0 or is_last:
                 save_checkpoint(checkpoint_path, run, step, states, train_keys, history)
     finally:
@@ -173,10 +176,11 @@ def fit(learner: Learner, dataset: MultiAgentDataset, config: TrainConfig, evalu
     rate = (step - start_step) / train_seconds if train_seconds > 0 else 0.0
     summary = {"run": run, "step": step, "steps_per_second": rate, "train_seconds": train_seconds,
                "wall_seconds": time.perf_counter() - started, "history": history}
-    if final_returns is not None:
-        summary["final"] = _history_entry(step, final_returns, score_fn)
+    if final_evaluation is not None:
+        summary["final"] = _history_entry(step, final_evaluation, score_fn)
     logger.write_summary(summary)
-    return FitResult(step=step, final_returns=final_returns, history=history, steps_per_second=rate,
+    return FitResult(step=step, final_returns=None if final_evaluation is None else final_evaluation.returns,
+                     history=history, steps_per_second=rate,
                      out_dir=out_dir, state=states)
 
 

@@ -66,18 +66,22 @@ class RunLogger:
                 writer.add_scalar(f"train/{n}", float(metrics[n][i]), step)
             writer.add_scalar("train/steps_per_second", steps_per_second, step)
 
-    def log_evaluation(self, step: int, returns: np.ndarray, normalised: np.ndarray | None) -> None:
+    def log_evaluation(self, step: int, returns: np.ndarray, normalised: np.ndarray | None,
+                       wins: np.ndarray | None = None) -> None:
+        """One row per seed; a ``win_rate`` column where the environment reports battles won."""
         rows = []
         for i, seed in enumerate(self.seeds):
             score = "" if normalised is None else float(normalised[i].mean())
             rows.append([step, seed, float(returns[i].mean()), float(returns[i].std()), float(returns[i].min()),
-                         float(returns[i].max()), score])
+                         float(returns[i].max()), score] + ([] if wins is None else [float(wins[i].mean())]))
             if self.writers:
                 self.writers[i].add_scalar("eval/return_mean", float(returns[i].mean()), step)
                 if normalised is not None:
                     self.writers[i].add_scalar("eval/normalised_score", float(normalised[i].mean()), step)
+                if wins is not None:
+                    self.writers[i].add_scalar("eval/win_rate", float(wins[i].mean()), step)
         self._append(self.eval_path, ["step", "seed", "return_mean", "return_std", "return_min", "return_max",
-                                      "normalised_score"], rows)
+                                      "normalised_score"] + ([] if wins is None else ["win_rate"]), rows)
 
     def write_summary(self, summary: dict[str, Any]) -> None:
         write_atomic(self.out_dir / "results.json", json.dumps(summary, indent=2).encode())
