@@ -23,6 +23,7 @@ import omiga.train.fit
 from omiga.algos import ALGORITHMS
 from omiga.behaviour.matd3 import MATD3Config
 from omiga.behaviour.ppo import PPOConfig
+from omiga.behaviour.smax_mappo import SmaxPPOConfig
 from omiga.cli.main import build_parser, main
 from omiga.config import REGISTERED, field_annotation, field_doc, field_range, flag_name
 from omiga.errors import OmigaInputError
@@ -30,7 +31,8 @@ from omiga.train.fit import TrainConfig
 
 ALGO_OF_CONFIG = {entry.config: name for name, entry in reversed(list(ALGORITHMS.items()))}  # first name wins
 ALGO_CONFIGS = list(dict.fromkeys(entry.config for entry in ALGORITHMS.values()))
-TRAINER_CONFIGS = {PPOConfig: "happo", MATD3Config: "matd3"}
+TRAINER_CONFIGS = {PPOConfig: ("Hopper-3x1", "happo"), MATD3Config: ("Hopper-3x1", "matd3"),
+                   SmaxPPOConfig: ("smax-5m_vs_6m", "mappo")}
 
 
 def _split(annotation: Any) -> tuple[Any, list[Any]]:
@@ -83,7 +85,7 @@ def _id(case: tuple[type, str, Any]) -> str:
 
 
 def test_every_config_is_registered():
-    assert set(ALGO_CONFIGS) | {TrainConfig, PPOConfig, MATD3Config} <= set(REGISTERED)
+    assert set(ALGO_CONFIGS) | {TrainConfig} | set(TRAINER_CONFIGS) <= set(REGISTERED)
 
 
 @pytest.mark.parametrize("cls", REGISTERED, ids=lambda c: c.__name__)
@@ -133,8 +135,9 @@ def test_train_cli_refuses_out_of_range(case, capsys, tmp_path: Path, monkeypatc
 def test_behaviour_cli_refuses_out_of_range(case, capsys, tmp_path: Path):
     cls, name, bad = case
     out = tmp_path / "run"
-    code = _run(["behaviour", "train", "--task", "Hopper-3x1", "--steps", "10", "--out", str(out),
-                 "--algo", TRAINER_CONFIGS[cls], flag_name(name), cli_text(bad)])
+    task, algo = TRAINER_CONFIGS[cls]
+    code = _run(["behaviour", "train", "--task", task, "--steps", "10", "--out", str(out),
+                 "--algo", algo, flag_name(name), cli_text(bad)])
     _assert_one_line_error(capsys, code, flag_name(name))
     assert not out.exists()
 

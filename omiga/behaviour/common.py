@@ -127,6 +127,35 @@ def clean_obs(obs: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return np.where(mask, obs, np.float32(0)).astype(np.float32)
 
 
+# ------------------------------------------------------------------------------- PPO equations
+def gae_advantages(reward, value, done, last_value, gamma: float, lam: float):
+    """Generalised advantage estimation over the leading time axis (JAX), for any trailing shape:
+    delta_t = r_t + gamma (1 - d_t) V_{t+1} - V_t,  A_t = delta_t + gamma lambda (1 - d_t) A_{t+1},
+    with ``done`` d_t = 1 where the episode ended after step t (``last_value`` is V after the last step)."""
+    import jax
+    import jax.numpy as jnp
+
+    def backward(carry, xs):
+        next_adv, next_value = carry
+        r, v, d = xs
+        nonterminal = 1.0 - d
+        adv = r + gamma * next_value * nonterminal - v + gamma * lam * nonterminal * next_adv
+        return (adv, v), adv
+
+    shape = jnp.broadcast_shapes(reward.shape[1:], value.shape[1:], done.shape[1:])
+    reward, value, done = (jnp.broadcast_to(x, (x.shape[0], *shape)) for x in (reward, value, done))
+    _, adv = jax.lax.scan(backward, (jnp.zeros(shape), jnp.broadcast_to(last_value, shape)), (reward, value, done),
+                          reverse=True)
+    return adv
+
+
+def clipped_surrogate(ratio, advantage, clip: float):
+    """PPO's clipped surrogate min(r A, clip(r, 1 - eps, 1 + eps) A) (to be maximised)."""
+    import jax.numpy as jnp
+
+    return jnp.minimum(ratio * advantage, jnp.clip(ratio, 1 - clip, 1 + clip) * advantage)
+
+
 # ----------------------------------------------------------------------------- serialisation
 def to_numpy_tree(tree):
     import jax

@@ -27,7 +27,8 @@ from typing import Annotated, Any
 import annotated_types as at
 import numpy as np
 
-from omiga.behaviour.common import (RunLogger, RunningMeanStd, actor_init, actor_mean, clean_obs, config_from_json, load_msgpack, obs_pad_mask, parse_task,
+from omiga.behaviour.common import (RunLogger, RunningMeanStd, actor_init, actor_mean, clean_obs, clipped_surrogate, config_from_json, gae_advantages,
+                                    load_msgpack, obs_pad_mask, parse_task,
                                     resumed_config, save_msgpack, save_policy, task_key)
 from omiga.config import (Activation, Discount, NonNegativeFloat, PositiveFloat, PositiveInt, Probability, Seed, UnitInterval,
                           Widths, config_class)
@@ -157,7 +158,7 @@ def _make_functions(cfg: PPOConfig, num_agents: int, obs_dim: int, state_dim: in
             logp = log_prob(p, obs[idx], act_[idx], m)
             ratio = jnp.exp(logp - old_logp[idx])
             weighted = factor[idx] * adv[idx]
-            surrogate = jnp.minimum(ratio * weighted, jnp.clip(ratio, 1 - cfg.clip, 1 + cfg.clip) * weighted)
+            surrogate = clipped_surrogate(ratio, weighted, cfg.clip)
             entropy = jnp.sum(m * (p["log_std"] + 0.5 * (LOG_2PI + 1)))
             loss = -surrogate.mean() - cfg.entropy_coef * entropy
             return loss, {"actor_loss": loss, "clip_frac": jnp.mean(jnp.abs(ratio - 1) > cfg.clip),
@@ -182,16 +183,7 @@ def _make_functions(cfg: PPOConfig, num_agents: int, obs_dim: int, state_dim: in
         done [T,E] (episode ended after the step; truncations already bootstrapped into reward), last_value [E]."""
         T, E = batch["reward"].shape
 
-        def gae_step(carry, xs):
-            next_adv, next_value = carry
-            r, v, d = xs
-            nonterminal = 1.0 - d
-            delta = r + cfg.gamma * next_value * nonterminal - v
-            adv = delta + cfg.gamma * cfg.gae_lambda * nonterminal * next_adv
-            return (adv, v), adv
-
-        _, adv = jax.lax.scan(gae_step, (jnp.zeros(E), batch["last_value"]),
-                              (batch["reward"], batch["value"], batch["done"]), reverse=True)
+        adv = gae_advantages(batch["reward"], batch["value"], batch["done"], batch["last_value"], cfg.gamma, cfg.gae_lambda)
         returns = adv + batch["value"]
         B = T * E
         flat = lambda x: x.reshape(B, *x.shape[2:])

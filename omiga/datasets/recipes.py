@@ -13,6 +13,11 @@ A recipe is a small JSON object (stored in ``omiga/registry/datasets.json``):
 ``"round-robin"`` (every copy's first episode, then every copy's second, ...) keeps episode lengths unbiased
 even for a few episodes; ``"finish"`` (the default, the order episodes finished in) favours short episodes
 when a rollout holds only a few per copy, and stays for the recipes recorded with it.
+``{"kind": "smax-rollout", "policy": P | null, "episodes": K, "seed": s}``
+    K whole episodes of a SMAX map (the entry's task, ``smax-<map>``), one per environment copy: copy j
+    starts from ``fold_in(PRNGKey(s), j)``; actions are sampled from SMAX policy file P's masked
+    categorical (null: uniformly among the available actions). The rollout is one jitted ``lax.scan``
+    per chunk of copies, so it is deterministic on a platform and takes seconds.
 ``{"kind": "concat", "parts": [name, ...]}``
     the named registry datasets joined episode-wise (medium-expert = medium + expert).
 ``{"kind": "mix", "parts": [a, b], "fraction": 0.5}``
@@ -36,6 +41,7 @@ from omiga.data.format import DatasetMetadata, MultiAgentDataset, concatenate
 from omiga.errors import OmigaInputError
 
 DEFAULT_ROLLOUT_ENVS = 16
+SMAX_CHUNK_BYTES = 256 * 2**20
 
 
 def rollout(task: str, policy, transitions: int, seed: int, num_envs: int = DEFAULT_ROLLOUT_ENVS,
@@ -136,6 +142,88 @@ def rollout(task: str, policy, transitions: int, seed: int, num_envs: int = DEFA
         metadata=meta)
 
 
+def smax_rollout(map_name: str, policy, episodes: int, seed: int, quality: str = "", source: str = "",
+                 extra: dict[str, Any] | None = None, progress: Callable[[int], None] | None = None) -> MultiAgentDataset:
+    """``episodes`` whole episodes of SMAX ``map_name`` under ``policy`` (a
+    :class:`omiga.behaviour.smax_mappo.SmaxPolicy`, or None for uniform random available actions)."""
+    import jax
+    import jax.numpy as jnp
+
+    from omiga.envs.smax import SmaxTask
+    from omiga.nets.policies import categorical_sample
+
+    if episodes <= 0:
+        raise OmigaInputError("episodes", f"must be > 0, got {episodes}")
+    task = SmaxTask(map_name)
+    spec = task.spec
+    if policy is not None and policy.header.get("scenario") != map_name:
+        raise OmigaInputError("policy", f"policy was trained on {policy.header.get('task')}, not smax-{map_name}")
+    N, O, K, S, L = spec.num_agents, spec.obs_dim, spec.action_dim, spec.state_dim, spec.episode_limit
+
+    def one_episode(key):
+        """Step one copy L times from a fresh episode: every episode ends within L steps; rows after
+        its end (the next episode, already begun by the auto-reset) are cut off afterwards."""
+        key, reset_key = jax.random.split(key)
+        env_state, view = task.reset(reset_key)
+
+        def step(carry, _):
+            env_state, view, key = carry
+            key, k_act, k_env = jax.random.split(key, 3)
+            logits = jnp.zeros((N, K)) if policy is None else policy.net.logits(policy.params, view.obs)
+            actions = categorical_sample(k_act, logits, view.avail)
+            out = task.step(k_env, env_state, actions)
+            row = {"obs": view.obs, "state": view.state, "avail": view.avail, "actions": actions, "reward": out.reward,
+                   "terminal": out.terminal, "truncated": out.truncated, "won": out.won, "final_obs": out.final_view.obs,
+                   "final_state": out.final_view.state, "final_avail": out.final_view.avail}
+            return (out.env_state, out.view, key), row
+
+        return jax.lax.scan(step, (env_state, view, key), None, length=L)[1]
+
+    # Copies run in chunks of a size fixed by the map alone (about SMAX_CHUNK_BYTES of rows): XLA's
+    # vectorised arithmetic can differ in the last bit between batch sizes, and a flipped bit can change
+    # which actions are available, so the chunk size must not depend on the number of episodes.
+    per_copy = L * (4 * (2 * N * O + 2 * S + N) + 2 * N * K + 16)
+    chunk = max(1, SMAX_CHUNK_BYTES // per_copy)
+    run_chunk = jax.jit(jax.vmap(one_episode))
+    base = jax.random.PRNGKey(seed)
+    parts: list[dict[str, np.ndarray]] = []
+    lengths, wins = [], []
+    for start in range(0, episodes, chunk):
+        count = min(chunk, episodes - start)
+        keys = jax.vmap(lambda j: jax.random.fold_in(base, j))(jnp.arange(start, start + chunk))
+        rows = jax.device_get(run_chunk(keys))
+        for j in range(count):
+            ended = rows["terminal"][j] | rows["truncated"][j]
+            length = int(np.argmax(ended)) + 1
+            last = length - 1
+            parts.append({"obs": rows["obs"][j, :length], "state": rows["state"][j, :length],
+                          "avail": rows["avail"][j, :length], "actions": rows["actions"][j, :length],
+                          "reward": rows["reward"][j, :length], "terminal": bool(rows["terminal"][j, last]),
+                          "final_obs": rows["final_obs"][j, last], "final_state": rows["final_state"][j, last],
+                          "final_avail": rows["final_avail"][j, last]})
+            lengths.append(length)
+            wins.append(bool(rows["won"][j, last]))
+            if progress is not None:
+                progress(1)
+    lengths_arr = np.asarray(lengths, np.int64)
+    T = int(lengths_arr.sum())
+    ends = np.cumsum(lengths_arr) - 1
+    terminal, truncated = np.zeros(T, bool), np.zeros(T, bool)
+    for i, part in enumerate(parts):
+        (terminal if part["terminal"] else truncated)[ends[i]] = True
+    stack = lambda name, dtype: np.concatenate([p[name] for p in parts]).astype(dtype)
+    final = lambda name, dtype: np.stack([p[name] for p in parts]).astype(dtype)
+    meta = DatasetMetadata(env="smax", scenario=map_name, agent_conf="", obs_mode="local", agent_obsk=None,
+                           quality=quality, episode_limit=L, source=source,
+                           extra={**(extra or {}), "episode_won": [int(w) for w in wins]})
+    return MultiAgentDataset(
+        state=stack("state", np.float32), obs=stack("obs", np.float32), actions=stack("actions", np.int32),
+        reward=stack("reward", np.float32), terminal=terminal, truncated=truncated, episode_lengths=lengths_arr,
+        final_state=final("final_state", np.float32), final_obs=final("final_obs", np.float32),
+        obs_sizes=np.asarray(spec.obs_sizes, np.int64), action_sizes=np.asarray(spec.action_sizes, np.int64),
+        metadata=meta, avail=stack("avail", bool), final_avail=final("final_avail", bool))
+
+
 def leading_fraction(dataset: MultiAgentDataset, fraction: float) -> MultiAgentDataset:
     """The leading whole episodes of ``dataset`` that first reach ``fraction`` of its transitions."""
     if not 0 < fraction <= 1:
@@ -152,7 +240,10 @@ def leading_fraction(dataset: MultiAgentDataset, fraction: float) -> MultiAgentD
             arrays[name] = array[:k]
         else:
             arrays[name] = array[:T]
-    return MultiAgentDataset(metadata=dataset.metadata, **arrays)
+    metadata = dataset.metadata
+    if "episode_won" in metadata.extra:
+        metadata = DatasetMetadata(**{**metadata.__dict__, "extra": {**metadata.extra, "episode_won": metadata.extra["episode_won"][:k]}})
+    return MultiAgentDataset(metadata=metadata, **arrays)
 
 
 def run_recipe(task: str, recipe: dict[str, Any], policy_root: Path, quality: str, source: str,
@@ -164,6 +255,12 @@ def run_recipe(task: str, recipe: dict[str, Any], policy_root: Path, quality: st
     kind = recipe.get("kind")
     extra = {"recipe": recipe}
     order = recipe.get("episode_order", "finish")
+    if kind == "smax-rollout":
+        from omiga.behaviour.smax_mappo import load_smax_policy, smax_map_of
+
+        policy = None if recipe["policy"] is None else load_smax_policy(policy_root / recipe["policy"])
+        return smax_rollout(smax_map_of(task), policy, int(recipe["episodes"]), int(recipe["seed"]), quality=quality,
+                            source=source, extra=extra, progress=progress)
     if kind == "rollout":
         policy = None if recipe["policy"] is None else load_policy(policy_root / recipe["policy"])
         return rollout(task, policy, int(recipe["transitions"]), int(recipe["seed"]), quality=quality, source=source,
@@ -185,6 +282,8 @@ def run_recipe(task: str, recipe: dict[str, Any], policy_root: Path, quality: st
         parts = [load_part(name) for name in recipe["parts"]]
         if kind == "mix":
             parts = [leading_fraction(p, frac) for p in parts]
+        if all("episode_won" in p.metadata.extra for p in parts):  # SMAX: which episodes were won, kept episode-wise
+            extra = {**extra, "episode_won": [w for p in parts for w in p.metadata.extra["episode_won"]]}
         meta = DatasetMetadata(**{**parts[0].metadata.__dict__, "quality": quality, "source": source, "extra": extra})
         return concatenate(parts, meta)
     raise OmigaInputError("recipe", f"unknown recipe kind '{kind}'")

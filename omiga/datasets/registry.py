@@ -63,7 +63,10 @@ def dataset_path(name: str) -> Path:
 
 def _task_of(task: str) -> str:
     from omiga.behaviour.common import parse_task, task_key
+    from omiga.behaviour.smax_mappo import SMAX_TASK_PREFIX
 
+    if task.startswith(SMAX_TASK_PREFIX):
+        return task
     return task_key(*parse_task(task))
 
 
@@ -75,6 +78,8 @@ def reference_returns(task: str, registry: dict[str, Any] | None = None) -> tupl
     if key not in registry["tasks"]:
         raise OmigaInputError("task", f"no normalisation references for '{task}' (known: {', '.join(sorted(registry['tasks'])) or 'none'})")
     refs = registry["tasks"][key]
+    if "expert_return" not in refs:  # SMAX tasks: returns and win rates are reported as they are, as SMAC's are
+        raise OmigaInputError("task", f"'{task}' has no normalised score (its returns are on SMAC's 20-point scale)")
     return float(refs["random_return"]["mean"]), float(refs["expert_return"]["mean"])
 
 
@@ -199,8 +204,11 @@ def build_dataset(name: str, force: bool = False, verify: bool = True, quiet: bo
 
 
 def _recipe_transitions(recipe: dict[str, Any]) -> int:
+    """How far the build's progress display counts (SMAX rollouts count episodes)."""
     if recipe["kind"] in ("rollout", "replay"):
         return int(recipe["transitions"])
+    if recipe["kind"] == "smax-rollout":
+        return int(recipe["episodes"])
     return 0
 
 

@@ -32,7 +32,8 @@ closest honest stand-ins, described in ``docs/smax.md``.
 from __future__ import annotations
 
 import contextlib
-import io
+import os
+import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property
@@ -91,11 +92,29 @@ MAPS: dict[str, SmaxMap] = {m.name: m for m in (
 )}
 
 
+@contextlib.contextmanager
+def _stdout_silenced():
+    """Importing jaxmarl prints a notice about optional submodules to stdout, and its MABrax module resets
+    ``sys.stdout`` / ``sys.stderr`` to the interpreter's original streams (undoing any redirection, a test
+    runner's capture included). So: silence file descriptor 1 meanwhile, then put both streams back. The
+    notice would otherwise precede every one-line CLI error and every progress line."""
+    saved_out, saved_err = sys.stdout, sys.stderr
+    saved_out.flush()
+    saved_fd, devnull = os.dup(1), os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, 1)
+    try:
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved_fd, 1)
+        os.close(saved_fd)
+        os.close(devnull)
+        sys.stdout, sys.stderr = saved_out, saved_err
+
+
 def _import_jaxmarl():
     try:
-        # jaxmarl prints a notice about optional submodules to stdout on import; it would otherwise precede
-        # every one-line CLI error and every progress line.
-        with contextlib.redirect_stdout(io.StringIO()):
+        with _stdout_silenced():
             import jaxmarl
             from jaxmarl.environments.smax import Scenario
     except ImportError as error:

@@ -21,7 +21,7 @@ import numpy as np
 
 from omiga.algos.base import Learner
 from omiga.config import NonEmptyStr, NonNegativeInt, PositiveInt, Seeds, config_class
-from omiga.data.format import MultiAgentDataset
+from omiga.data.format import DatasetMetadata, MultiAgentDataset
 from omiga.errors import OmigaInputError
 from omiga.progress import progress_bar
 from omiga.train.checkpoint import read_checkpoint, restore_state, save_checkpoint
@@ -43,8 +43,10 @@ class TrainConfig:
     """Transitions per minibatch (paper: 128)."""
     seeds: Seeds = (0,)
     """Distinct seeds, trained together as a batch dimension (paper: 5 seeds)."""
-    obs_mode: Literal["global", "local"] = "global"
-    """Learner inputs: 'global' (the paper's view) or 'local' (MaMuJoCo's agent_obsk view)."""
+    obs_mode: Literal["auto", "global", "local"] = "auto"
+    """Learner inputs: 'global' (the paper's MaMuJoCo view: z-scored state + agent id), 'local' (each agent's own
+    observation: MaMuJoCo's agent_obsk view, SMAC's unit features) or 'auto' (the paper's choice for the
+    dataset's environment: global on MaMuJoCo, local on SMAX and SMAC)."""
     eval_every: NonNegativeInt = 5000
     """Gradient steps between evaluations (0: only the final one)."""
     eval_episodes: PositiveInt = 32
@@ -93,6 +95,13 @@ def _history_entry(step: int, result: EvaluationResult, score_fn: Callable[[np.n
     return entry
 
 
+def resolve_obs_mode(config: TrainConfig, metadata: DatasetMetadata) -> TrainConfig:
+    """``config`` with ``obs_mode='auto'`` replaced by the paper's view for the dataset's environment."""
+    if config.obs_mode != "auto":
+        return config
+    return dataclasses.replace(config, obs_mode="global" if metadata.env == "mamujoco" else "local")
+
+
 def _check_resumable(saved: dict[str, Any], run: dict[str, Any], where: Path) -> None:
     for key in ("algo", "algo_config", "learner_spec", "dataset_checksum"):
         if saved.get(key) != run.get(key):
@@ -116,6 +125,7 @@ def fit(learner: Learner, dataset: MultiAgentDataset, config: TrainConfig, evalu
         run_info: extra JSON-serialisable description stored with the run (dataset path, env, algo name).
         score_fn: maps returns to normalised scores for logging.
     """
+    config = resolve_obs_mode(config, dataset.metadata)
     out_dir = Path(config.out_dir)
     checkpoint_path = out_dir / CHECKPOINT_NAME
     data = to_device(dataset, config.obs_mode)

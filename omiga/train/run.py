@@ -25,7 +25,7 @@ from omiga.envs import EnvSpec, make_vec_env
 from omiga.errors import OmigaInputError
 from omiga.train.checkpoint import read_checkpoint, restore_state
 from omiga.train.evaluate import EvaluationResult, Evaluator
-from omiga.train.fit import CHECKPOINT_NAME, FitResult, TrainConfig, fit
+from omiga.train.fit import CHECKPOINT_NAME, FitResult, TrainConfig, fit, resolve_obs_mode
 from omiga.train.loop import init_states, seed_keys
 from omiga.train.sampler import learner_spec
 
@@ -73,6 +73,7 @@ def train(dataset: str | Path | MultiAgentDataset, algo: str = "omiga", config: 
     else:
         data, path = open_dataset(dataset)
     where = str(path) if path else "dataset"
+    config = resolve_obs_mode(config, data.metadata)
     learner = make_learner(algo, learner_spec(data, config.obs_mode), **algo_overrides)
     evaluator = None
     make_env = env_factory(data.metadata)

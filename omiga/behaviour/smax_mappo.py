@@ -1,0 +1,367 @@
+"""MAPPO for SMAX maps, fully jitted: every update (rollout of E copies x T steps, GAE, epochs x minibatches)
+is one XLA program built on ``lax.scan`` over :class:`omiga.envs.smax.SmaxTask`'s pure step function.
+
+The method is MAPPO as Yu et al. (2022, "The Surprising Effectiveness of PPO in Cooperative Multi-Agent
+Games") run it on SMAC:
+
+* one actor shared by all agents, on its local observation with a one-hot agent id, a categorical head
+  masked to the available actions: ``pi(a_i | o_i, i)``;
+* a centralised critic on the global state with the agent id, ``V(s, i)`` (the team reward is shared, so
+  every agent's advantage is its own GAE of that reward);
+* PPO's clipped surrogate ``E[min(r A, clip(r, 1 - eps, 1 + eps) A)]`` plus an entropy bonus, advantages
+  normalised over the batch, Adam with a learning rate annealed linearly, global-norm gradient clipping.
+
+SMAC-specific choices (all config fields, defaults set from the MAPPO paper's SMAC table and from the runs
+recorded in ``docs/smax.md``): the reward is learnt on SMAX's own scale (``reward_scale`` 0.1 undoes the
+adapter's x10), an episode cut by the time limit bootstraps ``gamma V(s_T)`` into its last reward rather than
+treating the limit as a terminal, and dead agents (whose only available action is *stop*) contribute no
+policy gradient because their masked policy is deterministic.
+
+A run folder holds ``checkpoint.msgpack`` (networks, optimisers, environment states, RNG: a resumed run
+continues bit for bit), ``policies/step_*.policy.msgpack`` (the actor and a JSON header, what the dataset
+recipes roll out) and ``progress.csv`` / ``tb/`` with the return and win rate of the episodes finished in
+each update.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from omiga.behaviour.common import RunLogger, clipped_surrogate, config_from_json, gae_advantages, load_msgpack, resumed_config, save_msgpack
+from omiga.config import Discount, NonNegativeFloat, PositiveFloat, PositiveInt, Probability, Seed, UnitInterval, Widths, config_class
+from omiga.errors import OmigaInputError
+
+SMAX_TASK_PREFIX = "smax-"
+
+
+@config_class
+class SmaxPPOConfig:
+    """Hyper-parameters of MAPPO on SMAX (defaults: the MAPPO paper's SMAC settings where they apply)."""
+
+    num_envs: PositiveInt = 64
+    """SMAX copies stepped together inside the jitted rollout."""
+    rollout_len: PositiveInt = 128
+    """Steps per copy per update (batch = num_envs x rollout_len x agents rows)."""
+    epochs: PositiveInt = 5
+    """Passes over the batch per update (MAPPO's SMAC setting for hard maps)."""
+    minibatches: PositiveInt = 4
+    """Minibatches per pass."""
+    lr: UnitInterval = 5e-4
+    """Adam learning rate of actor and critic (MAPPO's SMAC value), annealed linearly to lr_final_frac of it."""
+    lr_final_frac: Probability = 0.1
+    """Fraction of the learning rate reached at the end of training."""
+    gamma: Discount = 0.99
+    """Discount factor."""
+    gae_lambda: Probability = 0.95
+    """GAE lambda."""
+    clip: PositiveFloat = 0.2
+    """PPO clip range of the probability ratio."""
+    entropy_coef: NonNegativeFloat = 0.01
+    """Entropy bonus of the actor (MAPPO's SMAC value; keeps the policy from collapsing early)."""
+    max_grad_norm: PositiveFloat = 10.0
+    """Global-norm gradient clip of each optimiser (MAPPO's SMAC value)."""
+    actor_hidden: Widths = (128, 128)
+    """Actor MLP widths (ReLU)."""
+    critic_hidden: Widths = (256, 256)
+    """Critic MLP widths (ReLU)."""
+    reward_scale: PositiveFloat = 0.1
+    """Factor on the adapter's rewards for learning (0.1: SMAX's own 0..2 scale per episode)."""
+    checkpoint_every: PositiveInt = 500_000
+    """Environment steps between full checkpoints."""
+    policy_every: PositiveInt = 250_000
+    """Environment steps between saved policy files."""
+    seed: Seed = 0
+    """Run seed."""
+
+    def __post_init__(self) -> None:
+        if (self.num_envs * self.rollout_len) % self.minibatches:
+            raise OmigaInputError("--minibatches", f"must divide num_envs x rollout_len = "
+                                                   f"{self.num_envs * self.rollout_len}, got {self.minibatches}")
+
+
+def smax_map_of(task: str) -> str:
+    """``"smax-5m_vs_6m"`` -> ``"5m_vs_6m"`` (one of :data:`omiga.envs.smax.MAPS`)."""
+    from omiga.envs.smax import MAPS
+
+    name = task[len(SMAX_TASK_PREFIX):] if task.startswith(SMAX_TASK_PREFIX) else None
+    if name not in MAPS:
+        raise OmigaInputError("--task", f"unknown SMAX task '{task}' (known: {', '.join(SMAX_TASK_PREFIX + m for m in MAPS)})")
+    return name
+
+
+# ------------------------------------------------------------------------------------ networks
+class SmaxActorCritic:
+    """The shared actor pi(a | o_i, i) and critic V(s, i), with their jitted helpers."""
+
+    def __init__(self, num_agents: int, num_actions: int, actor_hidden: tuple[int, ...], critic_hidden: tuple[int, ...]):
+        from omiga.nets.layers import MLP
+
+        self.num_agents, self.num_actions = num_agents, num_actions
+        self.actor = MLP(tuple(actor_hidden), num_actions)
+        self.critic = MLP(tuple(critic_hidden), 1)
+
+    def _with_id(self, x):
+        import jax.numpy as jnp
+
+        ids = jnp.broadcast_to(jnp.eye(self.num_agents, dtype=x.dtype), (*x.shape[:-2], self.num_agents, self.num_agents))
+        return jnp.concatenate([x, ids], axis=-1)
+
+    def logits(self, actor_params, obs):
+        """obs [..., N, O] -> masked-head logits [..., N, K] (mask them with the available actions)."""
+        return self.actor.apply(actor_params, self._with_id(obs))
+
+    def value(self, critic_params, state):
+        """state [..., S] -> V(s, i) [..., N]."""
+        import jax.numpy as jnp
+
+        per_agent = jnp.broadcast_to(state[..., None, :], (*state.shape[:-1], self.num_agents, state.shape[-1]))
+        return self.critic.apply(critic_params, self._with_id(per_agent))[..., 0]
+
+    def init(self, key, obs_dim: int, state_dim: int):
+        import jax
+        import jax.numpy as jnp
+
+        ka, kc = jax.random.split(key)
+        return {"actor": self.actor.init(ka, jnp.zeros((1, obs_dim + self.num_agents))),
+                "critic": self.critic.init(kc, jnp.zeros((1, state_dim + self.num_agents)))}
+
+
+def masked_entropy(logits, avail):
+    """Entropy of the categorical over the available actions -> [..., N]."""
+    import jax
+    import jax.numpy as jnp
+
+    from omiga.nets.policies import masked_logits
+
+    log_p = jax.nn.log_softmax(masked_logits(logits, avail), axis=-1)
+    return -jnp.sum(jnp.where(avail, jnp.exp(log_p) * log_p, 0.0), axis=-1)
+
+
+# ---------------------------------------------------------------------------------- one update
+def make_update(task, net: SmaxActorCritic, cfg: SmaxPPOConfig, total_updates: int):
+    """The jitted ``update(runner) -> (runner, metrics)``: one rollout of E x T steps and the PPO epochs."""
+    import jax
+    import jax.numpy as jnp
+    import optax
+
+    from omiga.nets.policies import categorical_log_prob, categorical_sample
+
+    E, T, N = cfg.num_envs, cfg.rollout_len, net.num_agents
+    optimiser = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.scale_by_adam(eps=1e-5))
+    step_all = jax.vmap(task.step)
+
+    def rollout_step(carry, _):
+        params, env_state, view, ep_return, key = carry
+        key, k_act, k_env = jax.random.split(key, 3)
+        logits = net.logits(params["actor"], view.obs)
+        actions = categorical_sample(k_act, logits, view.avail)
+        log_prob = categorical_log_prob(logits, view.avail, actions)
+        value = net.value(params["critic"], view.state)
+        out = step_all(jax.random.split(k_env, E), env_state, actions)
+        done = out.terminal | out.truncated
+        # A time-limit end is not a terminal: bootstrap gamma V(s_T) into the last reward.
+        final_value = net.value(params["critic"], out.final_view.state)
+        reward = cfg.reward_scale * out.reward[:, None] + cfg.gamma * final_value * out.truncated[:, None]
+        ep_return = ep_return + out.reward
+        finished = (jnp.sum(jnp.where(done, ep_return, 0.0)), jnp.sum(done), jnp.sum(out.won))
+        transition = {"obs": view.obs, "state": view.state, "avail": view.avail, "actions": actions,
+                      "log_prob": log_prob, "value": value, "reward": reward, "done": done}
+        return (params, out.env_state, out.view, jnp.where(done, 0.0, ep_return), key), (transition, finished)
+
+    def loss_fn(params, mb):
+        """PPO's clipped surrogate with the entropy bonus, plus the critic's squared error, on a minibatch of
+        positions [P] with all their agents: obs [P, N, O], state [P, S], the rest [P, N]."""
+        logits = net.logits(params["actor"], mb["obs"])
+        log_prob = categorical_log_prob(logits, mb["avail"], mb["actions"])
+        ratio = jnp.exp(log_prob - mb["log_prob"])
+        entropy = masked_entropy(logits, mb["avail"])
+        actor_loss = -jnp.mean(clipped_surrogate(ratio, mb["advantage"], cfg.clip)) - cfg.entropy_coef * jnp.mean(entropy)
+        critic_loss = 0.5 * jnp.mean((net.value(params["critic"], mb["state"]) - mb["return"]) ** 2)
+        return actor_loss + critic_loss, {"actor_loss": actor_loss, "critic_loss": critic_loss, "entropy": jnp.mean(entropy),
+                                           "approx_kl": jnp.mean((ratio - 1) - (log_prob - mb["log_prob"])),
+                                           "clip_frac": jnp.mean(jnp.abs(ratio - 1) > cfg.clip)}
+
+    def minibatch_step(carry, positions, batch, lr):
+        params, opt_state = carry
+        (_, info), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, jax.tree.map(lambda x: x[positions], batch))
+        # Actor and critic share no parameters; each has its own clipped Adam, as in MAPPO.
+        new_params, new_opt = {}, {}
+        for part in ("actor", "critic"):
+            updates, new_opt[part] = optimiser.update(grads[part], opt_state[part], params[part])
+            new_params[part] = jax.tree.map(lambda x, u: x - lr * u, params[part], updates)
+        return (new_params, new_opt), info
+
+    @jax.jit
+    def update(runner):
+        params, opt_state, key = runner["params"], runner["opt"], runner["key"]
+        (_, env_state, view, ep_return, key), (traj, finished) = jax.lax.scan(
+            rollout_step, (params, runner["env_state"], runner["view"], runner["ep_return"], key), None, length=T)
+        last_value = net.value(params["critic"], view.state)
+        advantage = gae_advantages(traj["reward"], traj["value"], traj["done"][..., None].astype(jnp.float32),
+                                   last_value, cfg.gamma, cfg.gae_lambda)         # [T, E, N]
+        positions = lambda x: x.reshape(T * E, *x.shape[2:])
+        batch = {name: positions(traj[name]) for name in ("obs", "state", "avail", "actions", "log_prob")}
+        batch["return"] = positions(advantage + traj["value"])
+        advantage = positions(advantage)
+        batch["advantage"] = (advantage - advantage.mean()) / (advantage.std() + 1e-8)
+        progress = runner["update"] / total_updates
+        lr = cfg.lr * jnp.maximum(cfg.lr_final_frac, 1.0 - (1.0 - cfg.lr_final_frac) * progress)
+
+        def epoch(carry, k):
+            order = jax.random.permutation(k, T * E).reshape(cfg.minibatches, -1)
+            return jax.lax.scan(partial(minibatch_step, batch=batch, lr=lr), carry, order)
+
+        key, k_epochs = jax.random.split(key)
+        (params, opt_state), info = jax.lax.scan(epoch, (params, opt_state), jax.random.split(k_epochs, cfg.epochs))
+        returned, episodes, wins = (jnp.sum(x) for x in finished)
+        metrics = {name: jnp.mean(value) for name, value in info.items()}
+        metrics.update(episodes=episodes, return_sum=returned, wins=wins, lr=lr)
+        runner = {"params": params, "opt": opt_state, "env_state": env_state, "view": view, "ep_return": ep_return,
+                  "key": key, "update": runner["update"] + 1}
+        return runner, metrics
+
+    return update, optimiser
+
+
+# ------------------------------------------------------------------------------------ policy files
+def policy_header(map_name: str, cfg: SmaxPPOConfig, spec, env_steps: int, win_rate: float | None,
+                  return_mean: float | None) -> dict[str, Any]:
+    return {"task": SMAX_TASK_PREFIX + map_name, "env": "smax", "scenario": map_name, "trainer": "mappo",
+            "kind": "categorical", "hidden": list(cfg.actor_hidden), "obs_sizes": list(spec.obs_sizes),
+            "action_sizes": list(spec.action_sizes), "env_steps": env_steps, "train_win_rate": win_rate,
+            "train_return_mean": return_mean}
+
+
+class SmaxPolicy:
+    """A saved SMAX actor: ``logits(obs [..., N, O])`` (jitted) and its header."""
+
+    def __init__(self, params: dict[str, Any], header: dict[str, Any]):
+        import jax
+
+        self.params, self.header = params, header
+        self.net = SmaxActorCritic(len(header["obs_sizes"]), int(header["action_sizes"][0]), tuple(header["hidden"]), (1,))
+        self.logits = jax.jit(partial(self.net.logits, self.params))
+
+
+def save_smax_policy(path: Path, actor_params, header: dict[str, Any]) -> None:
+    save_msgpack(path, {"params": actor_params, "header": json.dumps(header, sort_keys=True)})
+
+
+def load_smax_policy(path: str | Path) -> SmaxPolicy:
+    raw = load_msgpack(path)
+    try:
+        header = json.loads(raw["header"])
+        if header.get("kind") != "categorical" or header.get("env") != "smax":
+            raise ValueError("not a SMAX policy")
+        return SmaxPolicy(raw["params"], header)
+    except (KeyError, TypeError, ValueError) as error:
+        raise OmigaInputError(path, f"not an omiga SMAX policy file ({type(error).__name__}: {error})") from None
+
+
+# ------------------------------------------------------------------------------------------ trainer
+def _runner_template(task, net: SmaxActorCritic, cfg: SmaxPPOConfig, optimiser, key):
+    import jax
+    import jax.numpy as jnp
+
+    k_init, k_env, key = jax.random.split(key, 3)
+    spec = task.spec
+    params = net.init(k_init, spec.obs_dim, spec.state_dim)
+    env_state, view = jax.vmap(task.reset)(jax.random.split(k_env, cfg.num_envs))
+    return {"params": params, "opt": {part: optimiser.init(params[part]) for part in ("actor", "critic")},
+            "env_state": env_state, "view": view, "ep_return": jnp.zeros(cfg.num_envs), "key": key,
+            "update": jnp.zeros((), jnp.int32)}
+
+
+def train(task_name: str, out: str | Path, steps: int, config: SmaxPPOConfig | None = None, resume: bool = False,
+          quiet: bool = False, resume_overrides: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Train MAPPO on ``smax-<map>`` for ``steps`` environment steps in total (rounded up to whole updates),
+    writing ``checkpoint.msgpack``, ``policies/`` and ``progress.csv`` / ``tb/`` into ``out``. With ``resume``
+    the run continues from its checkpoint exactly (its stored config wins, ``resume_overrides`` aside)."""
+    import jax
+    from flax import serialization
+
+    from omiga.envs.smax import SmaxTask
+
+    map_name = smax_map_of(task_name)
+    out = Path(out)
+    ckpt_path = out / "checkpoint.msgpack"
+    raw = None
+    if resume:
+        if not ckpt_path.exists():
+            raise OmigaInputError("--resume", f"no checkpoint at {ckpt_path}")
+        raw = load_msgpack(ckpt_path)
+        if raw.get("task") != task_name:
+            raise OmigaInputError("--resume", f"checkpoint is for task {raw.get('task')}, not {task_name}")
+        config = resumed_config(config_from_json(SmaxPPOConfig, raw["config"]), resume_overrides or {}, out, int(raw["step"]))
+    elif ckpt_path.exists():
+        raise OmigaInputError("--out", f"{out} already holds a run; pass --resume to continue it or choose another folder")
+    cfg = config or SmaxPPOConfig()
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "policies").mkdir(exist_ok=True)
+
+    task = SmaxTask(map_name)
+    spec = task.spec
+    net = SmaxActorCritic(spec.num_agents, spec.action_dim, cfg.actor_hidden, cfg.critic_hidden)
+    per_update = cfg.num_envs * cfg.rollout_len
+    total_updates = -(-steps // per_update)
+    update, optimiser = make_update(task, net, cfg, total_updates)
+    runner = _runner_template(task, net, cfg, optimiser, jax.random.PRNGKey(cfg.seed))
+    step, next_policy, next_ckpt = 0, 0, cfg.checkpoint_every
+    recent: dict[str, list[float]] = {"return": [], "win": []}   # per-update figures of the last updates
+    if raw is not None:
+        runner = serialization.from_state_dict(runner, raw["runner"])
+        step, next_policy, next_ckpt = int(raw["step"]), int(raw["next_policy"]), int(raw["next_ckpt"])
+        recent = json.loads(raw["recent"])
+
+    def summary() -> tuple[float | None, float | None]:
+        """Return and win rate of the episodes finished in the last 10 updates."""
+        if not recent["return"]:
+            return None, None
+        return float(np.mean(recent["return"][-10:])), float(np.mean(recent["win"][-10:]))
+
+    def save_policy_file(at_step: int) -> None:
+        ret, win = summary()
+        save_smax_policy(out / "policies" / f"step_{at_step:09d}.policy.msgpack", runner["params"]["actor"],
+                         policy_header(map_name, cfg, spec, at_step, win, ret))
+
+    def save_checkpoint() -> None:
+        save_msgpack(ckpt_path, {"runner": serialization.to_state_dict(jax.device_get(runner)), "step": step,
+                                 "next_policy": next_policy, "next_ckpt": next_ckpt, "recent": json.dumps(recent),
+                                 "config": json.dumps(dataclasses.asdict(cfg)), "task": task_name})
+
+    logger = RunLogger(out, steps, step, quiet)
+    started = time.time()
+    try:
+        while step < steps:
+            if step >= next_policy:
+                save_policy_file(step)
+                next_policy += cfg.policy_every
+            runner, info = update(runner)
+            info = {k: float(v) for k, v in jax.device_get(info).items()}
+            step += per_update
+            episodes = info.pop("episodes")
+            returned, wins = info.pop("return_sum"), info.pop("wins")
+            if episodes > 0:
+                recent["return"].append(returned / episodes)
+                recent["win"].append(wins / episodes)
+                recent = {k: v[-50:] for k, v in recent.items()}
+            ret, win = summary()
+            logger.log(step, {**info, "episodes": episodes, "return_mean": float("nan") if ret is None else ret,
+                              "win_rate": float("nan") if win is None else win})
+            if step >= next_ckpt:
+                save_checkpoint()
+                next_ckpt += cfg.checkpoint_every
+        if not (out / "policies" / f"step_{step:09d}.policy.msgpack").exists():
+            save_policy_file(step)
+        save_checkpoint()
+    finally:
+        logger.close()
+    ret, win = summary()
+    return {"env_steps": step, "return_mean": ret, "win_rate": win, "wall_s": round(time.time() - started, 1)}
