@@ -47,7 +47,8 @@ def record_of(run_dir: Path, dataset: str, wall_seconds: float) -> dict:
     return {"dataset": dataset, "dataset_checksum": run["dataset_checksum"], "algo": run["algo"],
             "algo_config": run["algo_config"], "steps": summary["step"], "seeds": run["train"]["seeds"],
             "batch_size": run["train"]["batch_size"], "eval_episodes": run["train"]["eval_episodes"],
-            "behaviour_return": run["behaviour_return"], "evaluations": summary["history"],
+            "behaviour_return": run["behaviour_return"], "behaviour_win_rate": run.get("behaviour_win_rate"),
+            "evaluations": summary["history"],
             "final": summary["final"], "iterations_per_s_per_seed": round(summary["steps_per_second"], 1),
             "train_seconds": round(summary["train_seconds"], 1), "wall_seconds_this_call": round(wall_seconds, 1),
             "commit": git_commit()}

@@ -13,6 +13,7 @@ import re
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
+SMAX_DOC = HERE.parent / "docs" / "smax.md"
 ALGORITHMS_README = HERE.parent / "docs" / "algorithms" / "README.md"
 SHAPE_NAMES = {"ant": "Ant 2x4", "hopper": "Hopper 3x1", "halfcheetah": "HalfCheetah 6x1"}
 
@@ -77,24 +78,32 @@ def baselines_table(records: list[dict]) -> str:
         cells = {a: by_cell.get((dataset, a)) for a in algos}
         means = {a: _mean_std(r["final"]["return_mean"])[0] for a, r in cells.items() if r}
         best = max(means, key=means.get) if means else None
-        behaviour = next(r for r in cells.values() if r)["behaviour_return"]
-        row = [dataset, f"{behaviour['mean']:.0f}"]
+        first = next(r for r in cells.values() if r)
+        digits = 1 if first.get("behaviour_win_rate") is not None else 0
+        row = [dataset, f"{first['behaviour_return']['mean']:.{digits}f}" + _wins(first.get("behaviour_win_rate"))]
         for algo in algos:
             r = cells[algo]
             if r is None:
                 row.append("-")
                 continue
             mean, std = _mean_std(r["final"]["return_mean"])
-            text = f"{mean:.0f} ± {std:.0f}"
+            text = f"{mean:.{digits}f} ± {std:.{digits}f}"
             if "normalised_score" in r["final"]:
                 text += f" ({_mean_std(r['final']['normalised_score'])[0]:.1f})"
+            if "win_rate" in r["final"]:
+                text += _wins(_mean_std(r["final"]["win_rate"])[0])
             row.append(f"**{text}**" if algo == best else text)
         rows.append("| " + " | ".join(row) + " |")
     protocol = sorted({(r["steps"], len(r["seeds"]), r["eval_episodes"]) for r in records})
     notes = "; ".join(f"{steps:,} steps x {seeds} seeds, {episodes} evaluation episodes per seed"
                       for steps, seeds, episodes in protocol)
+    scores = "win rate in brackets" if any("win_rate" in r["final"] for r in records) else "normalised score in brackets"
     return "\n".join(rows) + f"\n\nProtocol: {notes}; return of the final evaluation, mean ± std over seeds " \
-                             "(normalised score in brackets), best mean in bold."
+                             f"({scores}), best mean in bold."
+
+
+def _wins(rate: float | None) -> str:
+    return "" if rate is None else f" ({100 * rate:.0f}% won)"
 
 
 def blocks() -> dict[Path, dict[str, str]]:
@@ -107,9 +116,13 @@ def blocks() -> dict[Path, dict[str, str]]:
     if mixed:
         readme["mixed_precision"] = mixed_precision_table(mixed)
     out = {HERE / "README.md": readme}
-    baselines = [json.loads(p.read_text()) for p in sorted((results / "baselines").glob("*/*.json"))]
-    if baselines:
-        out[ALGORITHMS_README] = {"baselines": baselines_table(baselines)}
+    records = [json.loads(p.read_text()) for p in sorted((results / "baselines").glob("*/*.json"))]
+    mujoco = [r for r in records if not r["dataset"].startswith("smax-")]
+    smax = [r for r in records if r["dataset"].startswith("smax-")]
+    if mujoco:
+        out[ALGORITHMS_README] = {"baselines": baselines_table(mujoco)}
+    if smax:
+        out[SMAX_DOC] = {"smax_results": baselines_table(smax)}
     return out
 
 

@@ -16,7 +16,7 @@ NAMES = sorted(REGISTRY["datasets"])
 
 
 def _policies(recipe):
-    if recipe["kind"] == "rollout":
+    if recipe["kind"] in ("rollout", "smax-rollout"):
         return [recipe["policy"]] if recipe["policy"] else []
     if recipe["kind"] == "replay":
         return [p["policy"] for p in recipe["policies"]]
@@ -48,11 +48,27 @@ def test_entry_has_card_checkpoints_and_checksum(name):
 
 def test_normalised_score_references():
     for task, refs in REGISTRY["tasks"].items():
+        if refs.get("env") == "smax":  # SMAC-style returns are reported on their own 20-point scale
+            with pytest.raises(OmigaInputError, match="no normalised score"):
+                reg.normalised_score(task, 10.0)
+            continue
         assert reg.normalised_score(task, refs["random_return"]["mean"]) == pytest.approx(0.0)
         assert reg.normalised_score(task, refs["expert_return"]["mean"]) == pytest.approx(100.0)
     assert reg.normalised_score("Hopper-3x1", REGISTRY["tasks"]["hopper-3x1"]["expert_return"]["mean"]) == pytest.approx(100.0)
     with pytest.raises(OmigaInputError):
         reg.normalised_score("Swimmer-2x1", 1.0)
+
+
+@pytest.mark.parametrize("name", [n for n in NAMES if REGISTRY["datasets"][n]["task"].startswith("smax-")])
+def test_smax_entries_record_win_rates_and_whole_episodes(name):
+    entry = REGISTRY["datasets"][name]
+    assert 0.0 <= entry["win_rate"] <= 1.0
+    recipe = entry["recipe"]
+    if recipe["kind"] == "smax-rollout":
+        assert entry["episodes"] == recipe["episodes"]
+    assert f"{100 * entry['win_rate']:.1f}%" in (REPO_ROOT / entry["card"]).read_text()
+    refs = REGISTRY["tasks"][entry["task"]]
+    assert refs["env"] == "smax" and refs["episode_limit"] > 0
 
 
 def test_resolve_dataset(tmp_path):

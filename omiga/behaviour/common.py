@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from omiga.config import Discount, PositiveFloat, PositiveInt, Probability, Seed, config_class
 from omiga.errors import OmigaInputError
 from omiga.fileio import write_atomic
 
@@ -127,7 +128,32 @@ def clean_obs(obs: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return np.where(mask, obs, np.float32(0)).astype(np.float32)
 
 
-# ------------------------------------------------------------------------------- PPO equations
+# ------------------------------------------------------------------------------ PPO config and equations
+@config_class
+class PPOSchedule:
+    """The fields HAPPO / MAPPO on MaMuJoCo (:class:`omiga.behaviour.ppo.PPOConfig`) and MAPPO on SMAX
+    (:class:`omiga.behaviour.smax_mappo.SmaxPPOConfig`) share, with their common defaults."""
+
+    num_envs: PositiveInt = 16
+    """Environments stepped together."""
+    rollout_len: PositiveInt = 128
+    """Steps per environment per update (batch = num_envs x rollout_len)."""
+    epochs: PositiveInt = 5
+    """Passes over the batch per update."""
+    minibatches: PositiveInt = 4
+    """Minibatches per pass."""
+    lr_final_frac: Probability = 0.1
+    """Fraction of each learning rate reached at the end of training (annealed linearly)."""
+    gamma: Discount = 0.99
+    """Discount factor."""
+    gae_lambda: Probability = 0.95
+    """GAE lambda."""
+    clip: PositiveFloat = 0.2
+    """PPO clip range of the probability ratio."""
+    seed: Seed = 0
+    """Run seed."""
+
+
 def gae_advantages(reward, value, done, last_value, gamma: float, lam: float):
     """Generalised advantage estimation over the leading time axis (JAX), for any trailing shape:
     delta_t = r_t + gamma (1 - d_t) V_{t+1} - V_t,  A_t = delta_t + gamma lambda (1 - d_t) A_{t+1},

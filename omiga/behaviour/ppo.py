@@ -27,42 +27,25 @@ from typing import Annotated, Any
 import annotated_types as at
 import numpy as np
 
-from omiga.behaviour.common import (RunLogger, RunningMeanStd, actor_init, actor_mean, clean_obs, clipped_surrogate, config_from_json, gae_advantages,
+from omiga.behaviour.common import (PPOSchedule, RunLogger, RunningMeanStd, actor_init, actor_mean, clean_obs, clipped_surrogate, config_from_json, gae_advantages,
                                     load_msgpack, obs_pad_mask, parse_task,
                                     resumed_config, save_msgpack, save_policy, task_key)
-from omiga.config import (Activation, Discount, NonNegativeFloat, PositiveFloat, PositiveInt, Probability, Seed, UnitInterval,
-                          Widths, config_class)
+from omiga.config import Activation, NonNegativeFloat, PositiveFloat, PositiveInt, UnitInterval, Widths, config_class
 from omiga.errors import OmigaInputError
 
 LOG_2PI = math.log(2 * math.pi)
 
 
 @config_class
-class PPOConfig:
+class PPOConfig(PPOSchedule):
     """Hyper-parameters of HAPPO / MAPPO (MuJoCo PPO defaults)."""
 
     sequential: bool = True
     """True: HAPPO (sequential agent updates in random order); false: MAPPO."""
-    num_envs: PositiveInt = 16
-    """Environments stepped together."""
-    rollout_len: PositiveInt = 128
-    """Steps per environment per update (batch = num_envs x rollout_len)."""
-    epochs: PositiveInt = 5
-    """Passes over the batch per update."""
-    minibatches: PositiveInt = 4
-    """Minibatches per pass (actor: per agent; critic)."""
     actor_lr: UnitInterval = 3e-4
     """Adam learning rate of the actors, annealed linearly to lr_final_frac of it."""
     critic_lr: UnitInterval = 5e-4
     """Adam learning rate of the critic, annealed linearly to lr_final_frac of it."""
-    lr_final_frac: Probability = 0.1
-    """Fraction of each learning rate reached at the end of training."""
-    gamma: Discount = 0.99
-    """Discount factor."""
-    gae_lambda: Probability = 0.95
-    """GAE lambda."""
-    clip: PositiveFloat = 0.2
-    """PPO clip range of the probability ratio."""
     entropy_coef: NonNegativeFloat = 0.0
     """Entropy bonus of the actors."""
     max_grad_norm: PositiveFloat = 0.5
@@ -81,8 +64,6 @@ class PPOConfig:
     """Environment steps between full checkpoints."""
     policy_every: PositiveInt = 25_000
     """Environment steps between saved policy files."""
-    seed: Seed = 0
-    """Run seed."""
 
     def __post_init__(self) -> None:
         if self.minibatches > self.num_envs * self.rollout_len:

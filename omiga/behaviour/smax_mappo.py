@@ -34,35 +34,21 @@ from typing import Any
 
 import numpy as np
 
-from omiga.behaviour.common import RunLogger, clipped_surrogate, config_from_json, gae_advantages, load_msgpack, resumed_config, save_msgpack
-from omiga.config import Discount, NonNegativeFloat, PositiveFloat, PositiveInt, Probability, Seed, UnitInterval, Widths, config_class
+from omiga.behaviour.common import PPOSchedule, RunLogger, clipped_surrogate, config_from_json, gae_advantages, load_msgpack, resumed_config, save_msgpack
+from omiga.config import NonNegativeFloat, PositiveFloat, PositiveInt, UnitInterval, Widths, config_class
 from omiga.errors import OmigaInputError
 
 SMAX_TASK_PREFIX = "smax-"
 
 
 @config_class
-class SmaxPPOConfig:
+class SmaxPPOConfig(PPOSchedule):
     """Hyper-parameters of MAPPO on SMAX (defaults: the MAPPO paper's SMAC settings where they apply)."""
 
     num_envs: PositiveInt = 64
-    """SMAX copies stepped together inside the jitted rollout."""
-    rollout_len: PositiveInt = 128
-    """Steps per copy per update (batch = num_envs x rollout_len x agents rows)."""
-    epochs: PositiveInt = 5
-    """Passes over the batch per update (MAPPO's SMAC setting for hard maps)."""
-    minibatches: PositiveInt = 4
-    """Minibatches per pass."""
+    """SMAX copies stepped together inside the jitted rollout (a batch is num_envs x rollout_len x agents rows)."""
     lr: UnitInterval = 5e-4
     """Adam learning rate of actor and critic (MAPPO's SMAC value), annealed linearly to lr_final_frac of it."""
-    lr_final_frac: Probability = 0.1
-    """Fraction of the learning rate reached at the end of training."""
-    gamma: Discount = 0.99
-    """Discount factor."""
-    gae_lambda: Probability = 0.95
-    """GAE lambda."""
-    clip: PositiveFloat = 0.2
-    """PPO clip range of the probability ratio."""
     entropy_coef: NonNegativeFloat = 0.01
     """Entropy bonus of the actor (MAPPO's SMAC value; keeps the policy from collapsing early)."""
     max_grad_norm: PositiveFloat = 10.0
@@ -77,8 +63,6 @@ class SmaxPPOConfig:
     """Environment steps between full checkpoints."""
     policy_every: PositiveInt = 250_000
     """Environment steps between saved policy files."""
-    seed: Seed = 0
-    """Run seed."""
 
     def __post_init__(self) -> None:
         if (self.num_envs * self.rollout_len) % self.minibatches:
@@ -153,7 +137,7 @@ def make_update(task, net: SmaxActorCritic, cfg: SmaxPPOConfig, total_updates: i
 
     from omiga.nets.policies import categorical_log_prob, categorical_sample
 
-    E, T, N = cfg.num_envs, cfg.rollout_len, net.num_agents
+    E, T = cfg.num_envs, cfg.rollout_len
     optimiser = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.scale_by_adam(eps=1e-5))
     step_all = jax.vmap(task.step)
 

@@ -70,14 +70,16 @@ def run_list(args) -> int:
         r = e.get("returns", {})
         b = e.get("behaviour", {})
         cached = reg.dataset_path(name).exists()
+        digits = 1 if "win_rate" in e else 0   # SMAX returns live on a 20-point scale
         rows.append((name, f"{e.get('transitions', 0):,}", f"{e.get('episodes', 0):,}",
-                     f"{r.get('mean', float('nan')):.0f} ± {r.get('std', float('nan')):.0f}",
-                     f"{r.get('min', float('nan')):.0f} / {r.get('max', float('nan')):.0f}",
+                     f"{r.get('mean', float('nan')):.{digits}f} ± {r.get('std', float('nan')):.{digits}f}",
+                     f"{r.get('min', float('nan')):.{digits}f} / {r.get('max', float('nan')):.{digits}f}",
+                     f"{100 * e['win_rate']:.0f}%" if "win_rate" in e else "-",
                      str(e.get("target_return") or "-"), f"{b.get('trainer', '-')}", "yes" if cached else "no"))
     if not rows:
         print("no datasets in the registry" + (f" for task {args.task}" if args.task else ""))
         return 0
-    header = ("dataset", "transitions", "episodes", "return mean ± std", "min / max", "target", "behaviour", "cached")
+    header = ("dataset", "transitions", "episodes", "return mean ± std", "min / max", "win rate", "target", "behaviour", "cached")
     widths = [max(len(str(x)) for x in col) for col in zip(header, *rows)]
     for row in (header, *rows):
         print("  ".join(str(x).ljust(w) for x, w in zip(row, widths)))
@@ -86,7 +88,10 @@ def run_list(args) -> int:
         print()
         for task in sorted(refs):
             t = refs[task]
-            print(f"{task}: normalisation references random {t['random_return']['mean']:.1f}, expert {t['expert_return']['mean']:.1f}")
+            if "expert_return" in t:
+                print(f"{task}: normalisation references random {t['random_return']['mean']:.1f}, expert {t['expert_return']['mean']:.1f}")
+            else:
+                print(f"{task}: random-policy return {t['random_return']['mean']:.2f} (SMAC's 20-point scale, no normalised score)")
     print(f"\ncache: {reg.data_dir()}")
     return 0
 

@@ -121,6 +121,7 @@ def smax_card_markdown(name: str, entry: dict[str, Any], task_refs: dict[str, An
         f"| checksum (SHA-256 of the arrays) | `{entry['checksum']}` |",
         f"| build time (shared 2-core machine, under load) | {entry['build_seconds']:.0f} s |", "",
         f"![return histogram]({histogram_name})", "",
+        f"Training curve of the behaviour run, the chosen policies marked: ![training]({entry['task']}_training.png)", "",
         f"Uniformly random available actions return {task_refs['random_return']['mean']:.2f} "
         f"(± {task_refs['random_return']['std']:.2f}, {task_refs['random_return']['episodes']} episodes) on this map.", "",
         "## Rebuild", "", "```", f"omiga datasets build {name}", "```", "",

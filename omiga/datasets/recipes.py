@@ -32,6 +32,7 @@ give the same dataset and checksum on the same platform.
 from __future__ import annotations
 
 import time
+from functools import lru_cache
 from pathlib import Path
 from typing import Any, Callable
 
@@ -142,25 +143,24 @@ def rollout(task: str, policy, transitions: int, seed: int, num_envs: int = DEFA
         metadata=meta)
 
 
-def smax_rollout(map_name: str, policy, episodes: int, seed: int, quality: str = "", source: str = "",
-                 extra: dict[str, Any] | None = None, progress: Callable[[int], None] | None = None) -> MultiAgentDataset:
-    """``episodes`` whole episodes of SMAX ``map_name`` under ``policy`` (a
-    :class:`omiga.behaviour.smax_mappo.SmaxPolicy`, or None for uniform random available actions)."""
+@lru_cache(maxsize=8)
+def _smax_episodes(map_name: str, actor_hidden: tuple[int, ...] | None):
+    """(task, jitted ``episodes(actor_params, keys [C]) -> rows [C, L, ...]``) of a map and actor architecture
+    (None: uniform random available actions). The actor's parameters are an argument, not constants, and the
+    function is built once per map and architecture: one compilation serves every policy of a training run."""
     import jax
     import jax.numpy as jnp
 
+    from omiga.behaviour.smax_mappo import SmaxActorCritic
     from omiga.envs.smax import SmaxTask
     from omiga.nets.policies import categorical_sample
 
-    if episodes <= 0:
-        raise OmigaInputError("episodes", f"must be > 0, got {episodes}")
     task = SmaxTask(map_name)
     spec = task.spec
-    if policy is not None and policy.header.get("scenario") != map_name:
-        raise OmigaInputError("policy", f"policy was trained on {policy.header.get('task')}, not smax-{map_name}")
-    N, O, K, S, L = spec.num_agents, spec.obs_dim, spec.action_dim, spec.state_dim, spec.episode_limit
+    N, K, L = spec.num_agents, spec.action_dim, spec.episode_limit
+    net = None if actor_hidden is None else SmaxActorCritic(N, K, actor_hidden, (1,))
 
-    def one_episode(key):
+    def one_episode(params, key):
         """Step one copy L times from a fresh episode: every episode ends within L steps; rows after
         its end (the next episode, already begun by the auto-reset) are cut off afterwards."""
         key, reset_key = jax.random.split(key)
@@ -169,7 +169,7 @@ def smax_rollout(map_name: str, policy, episodes: int, seed: int, quality: str =
         def step(carry, _):
             env_state, view, key = carry
             key, k_act, k_env = jax.random.split(key, 3)
-            logits = jnp.zeros((N, K)) if policy is None else policy.net.logits(policy.params, view.obs)
+            logits = jnp.zeros((N, K)) if net is None else net.logits(params, view.obs)
             actions = categorical_sample(k_act, logits, view.avail)
             out = task.step(k_env, env_state, actions)
             row = {"obs": view.obs, "state": view.state, "avail": view.avail, "actions": actions, "reward": out.reward,
@@ -179,19 +179,37 @@ def smax_rollout(map_name: str, policy, episodes: int, seed: int, quality: str =
 
         return jax.lax.scan(step, (env_state, view, key), None, length=L)[1]
 
+    return task, jax.jit(jax.vmap(one_episode, in_axes=(None, 0)))
+
+
+def smax_rollout(map_name: str, policy, episodes: int, seed: int, quality: str = "", source: str = "",
+                 extra: dict[str, Any] | None = None, progress: Callable[[int], None] | None = None) -> MultiAgentDataset:
+    """``episodes`` whole episodes of SMAX ``map_name`` under ``policy`` (a
+    :class:`omiga.behaviour.smax_mappo.SmaxPolicy`, or None for uniform random available actions)."""
+    import jax
+    import jax.numpy as jnp
+
+    if episodes <= 0:
+        raise OmigaInputError("episodes", f"must be > 0, got {episodes}")
+    if policy is not None and policy.header.get("scenario") != map_name:
+        raise OmigaInputError("policy", f"policy was trained on {policy.header.get('task')}, not smax-{map_name}")
+    task, run_chunk = _smax_episodes(map_name, None if policy is None else tuple(policy.header["hidden"]))
+    spec = task.spec
+    N, O, K, S, L = spec.num_agents, spec.obs_dim, spec.action_dim, spec.state_dim, spec.episode_limit
+    params = None if policy is None else policy.params
+
     # Copies run in chunks of a size fixed by the map alone (about SMAX_CHUNK_BYTES of rows): XLA's
     # vectorised arithmetic can differ in the last bit between batch sizes, and a flipped bit can change
     # which actions are available, so the chunk size must not depend on the number of episodes.
     per_copy = L * (4 * (2 * N * O + 2 * S + N) + 2 * N * K + 16)
     chunk = max(1, SMAX_CHUNK_BYTES // per_copy)
-    run_chunk = jax.jit(jax.vmap(one_episode))
     base = jax.random.PRNGKey(seed)
     parts: list[dict[str, np.ndarray]] = []
     lengths, wins = [], []
     for start in range(0, episodes, chunk):
         count = min(chunk, episodes - start)
         keys = jax.vmap(lambda j: jax.random.fold_in(base, j))(jnp.arange(start, start + chunk))
-        rows = jax.device_get(run_chunk(keys))
+        rows = jax.device_get(run_chunk(params, keys))
         for j in range(count):
             ended = rows["terminal"][j] | rows["truncated"][j]
             length = int(np.argmax(ended)) + 1

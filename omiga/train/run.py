@@ -85,6 +85,9 @@ def train(dataset: str | Path | MultiAgentDataset, algo: str = "omiga", config: 
     run_info = {"dataset": str(path) if path else None, "dataset_checksum": data.checksum(),
                 "dataset_metadata": dataclasses.asdict(data.metadata),
                 "behaviour_return": data.return_stats()}
+    won = data.metadata.extra.get("episode_won")
+    if won:  # SMAX datasets record which episodes their behaviour policy won
+        run_info["behaviour_win_rate"] = sum(won) / len(won)
     try:
         return fit(learner, data, config, evaluator, resume=resume, run_info=run_info,
                    score_fn=score_function(data.metadata))

@@ -10,6 +10,8 @@
    ``omiga/registry/checkpoints/smax-<map>/<quality>.policy.msgpack``.
 3. Datasets ``smax-<map>-<quality>`` (1000 episodes) and ``-lite`` (100) are built and recorded, plus the
    paper's mixed datasets (half of each of two qualities) on the maps that have them; then the cards.
+4. The run's training record (``progress.csv``) is kept as ``checkpoints/smax-<map>/training.csv`` and
+   drawn, with the chosen policies marked, as ``docs/datasets/smax-<map>_training.png``.
 Nothing in the registry or the cards is typed by hand.
 """
 
@@ -65,6 +67,32 @@ def choose(rows: list[dict], means: dict[str, float]) -> dict[str, dict | None]:
     return chosen
 
 
+def training_curve(task: str, csv_path: Path, chosen: dict[str, dict | None], png: Path) -> None:
+    """Return and win rate of the episodes finished in each update, against environment steps."""
+    import csv
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [r for r in csv.DictReader(csv_path.open()) if r["return_mean"] not in ("", "nan")]
+    steps = [int(r["env_steps"]) / 1e6 for r in rows]
+    fig, (ax_r, ax_w) = plt.subplots(1, 2, figsize=(8.0, 2.8), dpi=72)
+    ax_r.plot(steps, [float(r["return_mean"]) for r in rows], color="#4477aa")
+    ax_w.plot(steps, [100 * float(r["win_rate"]) for r in rows], color="#228833")
+    for quality, row in chosen.items():
+        if row is not None:
+            for ax in (ax_r, ax_w):
+                ax.axvline(row["step"] / 1e6, color="#aa3377", lw=0.8, ls="--")
+            ax_r.annotate(quality, (row["step"] / 1e6, ax_r.get_ylim()[1]), fontsize=7, rotation=90, va="top")
+    ax_r.set(xlabel="env steps (M)", ylabel="return (last 10 updates)", title=f"{task}: MAPPO training")
+    ax_w.set(xlabel="env steps (M)", ylabel="win rate % (last 10 updates)")
+    fig.tight_layout()
+    fig.savefig(png, metadata={"Software": None})
+    plt.close(fig)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("task", help="smax-<map>")
@@ -88,6 +116,8 @@ def main() -> None:
                  "bins": {q: list(b) for q, b in BINS.items()}, "paper_means": means, "policies": rows,
                  "chosen": chosen, "unreached": [q for q, row in chosen.items() if row is None]}
     write_atomic(target_dir / "selection.json", (json.dumps(selection, indent=1) + "\n").encode())
+    shutil.copyfile(run / "progress.csv", target_dir / "training.csv")
+    training_curve(task, target_dir / "training.csv", chosen, REPO / "docs" / "datasets" / f"{task}_training.png")
 
     registry = json.loads(reg.REGISTRY_FILE.read_text())
     spec = smax_spec(map_name)
