@@ -8,6 +8,7 @@ Reference semantics (the paper's code):
 
 from __future__ import annotations
 
+import json
 import os
 import pickle
 import sys
@@ -415,3 +416,21 @@ def test_smac_without_torch(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> 
     monkeypatch.setitem(sys.modules, "torch", None)  # as if PyTorch were not installed
     with pytest.raises(OmigaInputError, match=r"0.pt: reading SMAC torch files needs PyTorch: pip install 'omiga\[torch\]'"):
         import_smac_torch(episode, scenario="3m")
+
+
+def test_imported_smac_episodes_train_through_the_same_path(smac_dir: tuple[Path, list], tmp_path: Path, run_cli) -> None:
+    """The paper's SMAC files feed `omiga train` like any dataset; evaluating needs the real game, and
+    without it the run stops with one line before anything is written."""
+    folder, _ = smac_dir
+    out_file = tmp_path / "smac.h5"
+    code, _, err = run_cli("datasets", "import", "--format", "smac-torch", folder, out_file, "--scenario", "5m_vs_6m",
+                           "--quality", "good")
+    assert code == 0, err
+    code, out, err = run_cli("train", "--dataset", out_file, "--steps", "20", "--log-every", "10", "--no-eval",
+                             "--out", tmp_path / "run", "--no-progress", "--no-tensorboard")
+    assert code == 0, err
+    results = json.loads((tmp_path / "run" / "results.json").read_text())
+    assert results["step"] == 20 and results["run"]["train"]["obs_mode"] == "local"
+    code, out, err = run_cli("train", "--dataset", out_file, "--steps", "20", "--out", tmp_path / "run2", "--no-progress")
+    assert code == 2 and err.count("\n") == 1 and "StarCraft II" in err
+    assert not (tmp_path / "run2").exists()
