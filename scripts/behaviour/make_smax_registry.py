@@ -27,6 +27,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 
+from omiga.behaviour.common import load_msgpack  # noqa: E402
 from omiga.behaviour.smax_mappo import load_smax_policy, smax_map_of  # noqa: E402
 from omiga.data.format import load_dataset  # noqa: E402
 from omiga.datasets import registry as reg  # noqa: E402
@@ -112,7 +113,10 @@ def main() -> None:
     for quality, row in chosen.items():
         if row is not None:
             shutil.copyfile(run / "policies" / row["file"], target_dir / f"{quality}.policy.msgpack")
-    selection = {"task": task, "run": run.name, "trainer": "mappo", "select_episodes": args.select_episodes,
+    trained = load_msgpack(run / "checkpoint.msgpack")
+    selection = {"task": task, "run": run.name, "trainer": "mappo", "config": json.loads(trained["config"]),
+                 "resumes": [json.loads(line) for line in (run / "resumes.jsonl").read_text().splitlines()]
+                 if (run / "resumes.jsonl").exists() else [], "select_episodes": args.select_episodes,
                  "bins": {q: list(b) for q, b in BINS.items()}, "paper_means": means, "policies": rows,
                  "chosen": chosen, "unreached": [q for q, row in chosen.items() if row is None]}
     write_atomic(target_dir / "selection.json", (json.dumps(selection, indent=1) + "\n").encode())
