@@ -231,7 +231,10 @@ class SmaxPolicy:
 
         self.params, self.header = params, header
         self.net = SmaxActorCritic(len(header["obs_sizes"]), int(header["action_sizes"][0]), tuple(header["hidden"]), (1,))
-        self.logits = jax.jit(partial(self.net.logits, self.params))
+        self._logits = jax.jit(self.net.logits)  # parameters as an argument, not compiled in as constants
+
+    def logits(self, obs):
+        return self._logits(self.params, obs)
 
 
 def save_smax_policy(path: Path, actor_params, header: dict[str, Any]) -> None:
