@@ -265,6 +265,11 @@ class Policy:
         return mean + std * rng.standard_normal(mean.shape)
 
 
+def policy_path(run: Path, env_steps: int) -> Path:
+    """Where a trainer saves its policy after ``env_steps`` steps (the name the selection scripts read)."""
+    return Path(run) / "policies" / f"step_{env_steps:09d}.policy.msgpack"
+
+
 def save_policy(path: str | os.PathLike, params, obs_rms: RunningMeanStd, header: dict[str, Any]) -> None:
     save_msgpack(path, {"params": params, "obs_mean": obs_rms.mean, "obs_var": obs_rms.var,
                         "header": json.dumps(header, sort_keys=True)})

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from omiga.behaviour.common import (RunLogger, RunningMeanStd, actor_init, actor_mean, clean_obs, config_from_json,
-                                    load_msgpack, obs_pad_mask, parse_task, resumed_config, save_msgpack, save_policy,
+                                    load_msgpack, obs_pad_mask, parse_task, policy_path, resumed_config, save_msgpack, save_policy,
                                     task_key)
 from omiga.config import (Activation, ComputeDtype, Discount, NonNegativeFloat, NonNegativeInt, PositiveFloat, PositiveInt,
                           Seed, UnitInterval, Widths, config_class)
@@ -261,7 +261,7 @@ def train(task: str, out: str | Path, steps: int, config: MATD3Config | None = N
 
     def save_policy_file(at_step: int) -> None:
         h = dict(header, env_steps=at_step, train_return_mean=float(np.mean(recent[-20:])) if recent else None)
-        save_policy(out / "policies" / f"step_{at_step:09d}.policy.msgpack", ts["actor"], identity, h)
+        save_policy(policy_path(out, at_step), ts["actor"], identity, h)
 
     def save_checkpoint() -> None:
         buffer.save(out / "replay")
@@ -315,7 +315,7 @@ def train(task: str, out: str | Path, steps: int, config: MATD3Config | None = N
             if step >= next_ckpt:
                 save_checkpoint()
                 next_ckpt += cfg.checkpoint_every
-        if not (out / "policies" / f"step_{step:09d}.policy.msgpack").exists():
+        if not policy_path(out, step).exists():
             save_policy_file(step)
         save_checkpoint()
     finally:

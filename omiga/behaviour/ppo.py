@@ -28,7 +28,7 @@ import annotated_types as at
 import numpy as np
 
 from omiga.behaviour.common import (PPOSchedule, RunLogger, RunningMeanStd, actor_init, actor_mean, clean_obs, clipped_surrogate, config_from_json, gae_advantages,
-                                    load_msgpack, obs_pad_mask, parse_task,
+                                    load_msgpack, obs_pad_mask, parse_task, policy_path,
                                     resumed_config, save_msgpack, save_policy, task_key)
 from omiga.config import Activation, NonNegativeFloat, PositiveFloat, PositiveInt, UnitInterval, Widths, config_class
 from omiga.errors import OmigaInputError
@@ -282,7 +282,7 @@ def train(task: str, out: str | Path, steps: int, config: PPOConfig | None = Non
 
     def save_policy_file(at_step: int) -> None:
         h = dict(header, env_steps=at_step, train_return_mean=float(np.mean(recent[-20:])) if recent else None)
-        save_policy(out / "policies" / f"step_{at_step:09d}.policy.msgpack", ts["actor"], obs_rms, h)
+        save_policy(policy_path(out, at_step), ts["actor"], obs_rms, h)
 
     def save_checkpoint() -> None:
         save_msgpack(ckpt_path, {"train_state": serialization.to_state_dict(ts), "obs_rms": obs_rms.state_dict(),
@@ -352,7 +352,7 @@ def train(task: str, out: str | Path, steps: int, config: PPOConfig | None = Non
             if step >= next_ckpt:
                 save_checkpoint()
                 next_ckpt += cfg.checkpoint_every
-        if not (out / "policies" / f"step_{step:09d}.policy.msgpack").exists():
+        if not policy_path(out, step).exists():
             save_policy_file(step)
         save_checkpoint()
     finally:

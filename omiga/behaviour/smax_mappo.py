@@ -34,7 +34,8 @@ from typing import Any
 
 import numpy as np
 
-from omiga.behaviour.common import PPOSchedule, RunLogger, clipped_surrogate, config_from_json, gae_advantages, load_msgpack, resumed_config, save_msgpack
+from omiga.behaviour.common import (PPOSchedule, RunLogger, clipped_surrogate, config_from_json, gae_advantages, load_msgpack, policy_path,
+                                    resumed_config, save_msgpack)
 from omiga.config import NonNegativeFloat, PositiveFloat, PositiveInt, UnitInterval, Widths, config_class
 from omiga.errors import OmigaInputError
 
@@ -315,7 +316,7 @@ def train(task_name: str, out: str | Path, steps: int, config: SmaxPPOConfig | N
 
     def save_policy_file(at_step: int) -> None:
         ret, win = summary()
-        save_smax_policy(out / "policies" / f"step_{at_step:09d}.policy.msgpack", runner["params"]["actor"],
+        save_smax_policy(policy_path(out, at_step), runner["params"]["actor"],
                          policy_header(map_name, cfg, spec, at_step, win, ret))
 
     def save_checkpoint() -> None:
@@ -345,7 +346,7 @@ def train(task_name: str, out: str | Path, steps: int, config: SmaxPPOConfig | N
             if step >= next_ckpt:
                 save_checkpoint()
                 next_ckpt += cfg.checkpoint_every
-        if not (out / "policies" / f"step_{step:09d}.policy.msgpack").exists():
+        if not policy_path(out, step).exists():
             save_policy_file(step)
         save_checkpoint()
     finally:
