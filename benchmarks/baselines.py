@@ -61,14 +61,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", default="0,1,2", help="comma list of seeds, trained together")
     parser.add_argument("--eval-every", type=int, default=5000, help="steps between evaluations (>= 0)")
     parser.add_argument("--eval-episodes", type=int, default=32, help="episodes per seed and evaluation (>= 1)")
+    parser.add_argument("--checkpoint-every", type=int, default=0,
+                        help="steps between checkpoints (>= 0; 0: at every evaluation); a resume is bit-exact, so this "
+                             "only bounds what a killed run loses")
     parser.add_argument("--runs", type=Path, default=REPO / "runs" / "baselines", help="run folders (resumed)")
     args = parser.parse_args(argv)
     seeds = tuple(int(s) for s in args.seeds.split(",") if s)
+    if args.checkpoint_every < 0:
+        parser.error(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
+    checkpoint_every = args.checkpoint_every or args.eval_every or args.steps
     for dataset in [d for d in args.datasets.split(",") if d]:
         for algo in [a for a in args.algos.split(",") if a]:
             run_dir = args.runs / dataset / algo.replace("/", "")
             config = TrainConfig(steps=args.steps, seeds=seeds, eval_every=args.eval_every,
-                                 eval_episodes=args.eval_episodes, checkpoint_every=args.eval_every or args.steps,
+                                 eval_episodes=args.eval_episodes, checkpoint_every=checkpoint_every,
                                  out_dir=str(run_dir), tensorboard=False, progress=False)
             start = time.perf_counter()
             if _finished_step(run_dir) < args.steps:
