@@ -1,5 +1,6 @@
-"""Render the benchmark records as the markdown tables of benchmarks/README.md and docs/algorithms/README.md
-(never typed by hand).
+"""Render the benchmark records as the markdown tables of benchmarks/README.md, docs/algorithms/README.md and
+docs/smax.md (never typed by hand): the speed benchmarks' JSON here, and the run records of
+``omiga bench baselines`` under results/records.
 
     python benchmarks/report.py            # print the tables
     python benchmarks/report.py --write    # replace the generated blocks in those files
@@ -12,15 +13,14 @@ import json
 import re
 from pathlib import Path
 
-import numpy as np
-
-from omiga.algos import ALGORITHMS
-from omiga.bench.report import mean_std
+from omiga.bench.records import load_records
+from omiga.bench.report import CELLS_TEXT, prepare, protocol_text, results_table
 from omiga.bench.speed_tables import algorithm_speed_table, speed_table
 
 HERE = Path(__file__).resolve().parent
 SMAX_DOC = HERE.parent / "docs" / "smax.md"
 ALGORITHMS_README = HERE.parent / "docs" / "algorithms" / "README.md"
+RECORDS = HERE.parent / "results" / "records"   # `omiga bench baselines` writes them
 
 
 def mixed_precision_table(records: list[dict]) -> str:
@@ -34,47 +34,15 @@ def mixed_precision_table(records: list[dict]) -> str:
     return "\n".join(rows)
 
 
-def _mean_std(values: list[float]) -> tuple[float, float]:
-    return mean_std(np.asarray(values, dtype=np.float64))   # sample std (ddof 1), as in `omiga report`
-
-
-def baselines_table(records: list[dict]) -> str:
-    """Datasets x algorithms: final return mean +- std over seeds (normalised score), best mean in bold."""
-    recorded = {r["algo"] for r in records}
-    algos = [a for a in ALGORITHMS if a in recorded]   # the registry's order, whatever order the records came in
-    datasets = list(dict.fromkeys(r["dataset"] for r in records))
-    by_cell = {(r["dataset"], r["algo"]): r for r in records}
-    rows = ["| dataset | behaviour return | " + " | ".join(algos) + " |", "|---|---:|" + "---:|" * len(algos)]
-    for dataset in datasets:
-        cells = {a: by_cell.get((dataset, a)) for a in algos}
-        means = {a: _mean_std(r["final"]["return_mean"])[0] for a, r in cells.items() if r}
-        best = max(means, key=means.get) if means else None
-        first = next(r for r in cells.values() if r)
-        digits = 1 if first.get("behaviour_win_rate") is not None else 0
-        row = [dataset, f"{first['behaviour_return']['mean']:.{digits}f}" + _wins(first.get("behaviour_win_rate"))]
-        for algo in algos:
-            r = cells[algo]
-            if r is None:
-                row.append("-")
-                continue
-            mean, std = _mean_std(r["final"]["return_mean"])
-            text = f"{mean:.{digits}f} ± {std:.{digits}f}"
-            if "normalised_score" in r["final"]:
-                text += f" ({_mean_std(r['final']['normalised_score'])[0]:.1f})"
-            if "win_rate" in r["final"]:
-                text += _wins(_mean_std(r["final"]["win_rate"])[0])
-            row.append(f"**{text}**" if algo == best else text)
-        rows.append("| " + " | ".join(row) + " |")
-    protocol = sorted({(r["steps"], len(r["seeds"]), r["eval_episodes"]) for r in records})
-    notes = "; ".join(f"{steps:,} steps x {seeds} seeds, {episodes} evaluation episodes per seed"
-                      for steps, seeds, episodes in protocol)
-    scores = "win rate in brackets" if any("win_rate" in r["final"] for r in records) else "normalised score in brackets"
-    return "\n".join(rows) + f"\n\nProtocol: {notes}; return of the final evaluation, mean ± sample std over seeds " \
-                             f"({scores}), best mean in bold."
-
-
-def _wins(rate: float | None) -> str:
-    return "" if rate is None else f" ({100 * rate:.0f}% won)"
+def baselines_tables(records_dir: Path) -> dict[str, str]:
+    """The ``baselines`` suite's records as two tables, MuJoCo and SMAX rows (``omiga report``'s layout)."""
+    records = prepare(load_records(sorted((records_dir / "baselines" / "reduced").rglob("*.json"))))
+    tables = {}
+    for name, rows in (("mujoco", [r for r in records if r["env"] != "smax"]),
+                       ("smax", [r for r in records if r["env"] == "smax"])):
+        if rows:
+            tables[name] = "\n\n".join([protocol_text(rows), results_table(rows), CELLS_TEXT])
+    return tables
 
 
 def blocks() -> dict[Path, dict[str, str]]:
@@ -87,13 +55,11 @@ def blocks() -> dict[Path, dict[str, str]]:
     if mixed:
         readme["mixed_precision"] = mixed_precision_table(mixed)
     out = {HERE / "README.md": readme}
-    records = [json.loads(p.read_text()) for p in sorted((results / "baselines").glob("*/*.json"))]
-    mujoco = [r for r in records if not r["dataset"].startswith("smax-")]
-    smax = [r for r in records if r["dataset"].startswith("smax-")]
-    if mujoco:
-        out[ALGORITHMS_README] = {"baselines": baselines_table(mujoco)}
-    if smax:
-        out[SMAX_DOC] = {"smax_results": baselines_table(smax)}
+    tables = baselines_tables(RECORDS)
+    if "mujoco" in tables:
+        out[ALGORITHMS_README] = {"baselines": tables["mujoco"]}
+    if "smax" in tables:
+        out[SMAX_DOC] = {"smax_results": tables["smax"]}
     return out
 
 

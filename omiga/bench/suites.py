@@ -202,6 +202,13 @@ def _smax_suite(name: str, description: str, qualities: tuple[str, ...]) -> Suit
         "lite datasets (100 episodes instead of 1000), 10k steps instead of 1e6, 3 seeds instead of 5")
 
 
+BASELINE_DATASETS = {
+    "reduced": ("hopper-3x1-medium-lite", "halfcheetah-6x1-medium-replay-lite",
+                "smax-6h_vs_8z-good", "smax-6h_vs_8z-medium", "smax-6h_vs_8z-poor"),
+    "full": ("hopper-3x1-medium", "halfcheetah-6x1-medium-replay",
+             "smax-6h_vs_8z-good", "smax-6h_vs_8z-medium", "smax-6h_vs_8z-poor")}
+"""The ``baselines`` suite's datasets: a MuJoCo task each where OMIGA is above and below its data at short
+budgets, and the SMAX map with every quality."""
 ABLATION_ALGOS = ("omiga", "omiga-w/o-w", "omiga-local-w")
 ALPHAS = (0.5, 2.0, 10.0, 50.0)
 
@@ -243,6 +250,13 @@ def named_suites() -> dict[str, Suite]:
                               overrides=({"compute_dtype": "float32"}, {"compute_dtype": "bfloat16"})),)},
             "3 seeds instead of 5, evaluated every 50k; the float32 cells are table1-mujoco's depth cells of OMIGA "
             "(the same run folders: one training serves both suites)"),
+        Suite("baselines", "Every algorithm on one dataset of each kind the baselines were first compared on "
+                           "(docs/algorithms/README.md; docs/smax.md for the SMAX rows)", {
+            "full": (Group(mujoco_algos, BASELINE_DATASETS["full"], FULL),),
+            "reduced": (Group(mujoco_algos, BASELINE_DATASETS["reduced"],
+                              Protocol(steps=10_000, seeds=(0, 1, 2), eval_every=5000, checkpoint_every=1000)),)},
+            "10k steps instead of 1e6, 3 seeds instead of 5, the two MuJoCo datasets in their lite size; "
+            "the SMAX datasets (6h_vs_8z, 1000 episodes) at full size"),
         Suite("smoke", "Two algorithms x two seeds on hopper-3x1-medium-lite for a few hundred steps (checks a setup)", {
             "reduced": (Group(("bc", "omiga"), ("hopper-3x1-medium-lite",),
                               Protocol(steps=400, seeds=(0, 1), eval_every=200, eval_episodes=2, checkpoint_every=200)),)},
