@@ -313,6 +313,50 @@ def load_policy(path: str | os.PathLike) -> Policy:
         raise OmigaInputError(path, f"not an omiga policy file ({type(error).__name__}: {error})") from None
 
 
+class SaveSchedule:
+    """When a behaviour trainer writes its policy files (what the dataset recipes collect from, every
+    ``policy_every`` env steps from step 0) and its resume checkpoint (every ``checkpoint_every`` steps).
+
+    The two counters are part of the checkpoint (:meth:`state`, read back by ``resumed``), so a resumed run
+    keeps the schedule of an uninterrupted one. ``save_policy_file(step)`` and ``save_checkpoint()`` are the
+    trainer's own writers; ``save_checkpoint`` may call :meth:`state`.
+    """
+
+    def __init__(self, run: Path, policy_every: int, checkpoint_every: int, save_policy_file, save_checkpoint,
+                 resumed: dict[str, Any] | None = None):
+        self.run, self.policy_every, self.checkpoint_every = Path(run), policy_every, checkpoint_every
+        self.save_policy_file, self.save_checkpoint = save_policy_file, save_checkpoint
+        self.next_policy, self.next_ckpt = 0, checkpoint_every
+        if resumed is not None:
+            self.next_policy, self.next_ckpt = int(resumed["next_policy"]), int(resumed["next_ckpt"])
+
+    def state(self) -> dict[str, int]:
+        return {"next_policy": self.next_policy, "next_ckpt": self.next_ckpt}
+
+    def before_update(self, step: int) -> None:
+        """A policy file of the policy that is about to collect data, when one is due."""
+        if step >= self.next_policy:
+            self.save_policy_file(step)
+            self.next_policy += self.policy_every
+
+    def after_update(self, step: int) -> None:
+        """A checkpoint, when one is due."""
+        if step >= self.next_ckpt:
+            self.save_checkpoint()
+            self.next_ckpt += self.checkpoint_every
+
+    def finish(self, step: int) -> None:
+        """The final policy file (unless one was written at this very step) and the final checkpoint."""
+        if not policy_path(self.run, step).exists():
+            self.save_policy_file(step)
+        self.save_checkpoint()
+
+
+def recent_mean(values: list[float], last: int = 20) -> float:
+    """Mean of the last ``last`` values (NaN before the first one), the trainers' smoothed training return."""
+    return float(np.mean(values[-last:])) if values else float("nan")
+
+
 # ---------------------------------------------------------------------------------------- logging
 class RunLogger:
     """Writes metrics to ``progress.csv`` and TensorBoard, and shows a progress bar with env-steps/s and returns."""

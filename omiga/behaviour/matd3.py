@@ -21,8 +21,8 @@ from typing import Any
 
 import numpy as np
 
-from omiga.behaviour.common import (RunLogger, RunningMeanStd, actor_init, actor_mean, clean_obs, obs_pad_mask, open_run,
-                                    parse_task, policy_path, save_msgpack, save_policy, task_key)
+from omiga.behaviour.common import (RunLogger, RunningMeanStd, SaveSchedule, actor_init, actor_mean, clean_obs, obs_pad_mask,
+                                    open_run, parse_task, policy_path, recent_mean, save_msgpack, save_policy, task_key)
 from omiga.config import (Activation, ComputeDtype, Discount, NonNegativeFloat, NonNegativeInt, PositiveFloat, PositiveInt,
                           Seed, UnitInterval, Widths, config_class)
 from omiga.fileio import write_atomic
@@ -231,11 +231,11 @@ def train(task: str, out: str | Path, steps: int, config: MATD3Config | None = N
     ts = init(k_init)
     buffer = ReplayBuffer(min(cfg.buffer_size, max(steps, 1)), N, O, S, A)
     rng = np.random.default_rng(cfg.seed)
-    step, next_policy, next_ckpt, update_debt = 0, 0, cfg.checkpoint_every, 0.0
+    step, update_debt = 0, 0.0
     recent: list[float] = []
     if raw is not None:
         ts = serialization.from_state_dict(ts, raw["train_state"])
-        step, next_policy, next_ckpt = int(raw["step"]), int(raw["next_policy"]), int(raw["next_ckpt"])
+        step = int(raw["step"])
         key = np.asarray(raw["key"], np.uint32)
         recent = [float(x) for x in np.asarray(raw["recent_returns"]).reshape(-1)]
         buffer.load(out / "replay")
@@ -247,16 +247,16 @@ def train(task: str, out: str | Path, steps: int, config: MATD3Config | None = N
               "action_sizes": list(spec.action_sizes), "squash": "tanh", "obs_clip": None}
 
     def save_policy_file(at_step: int) -> None:
-        h = dict(header, env_steps=at_step, train_return_mean=float(np.mean(recent[-20:])) if recent else None)
+        h = dict(header, env_steps=at_step, train_return_mean=recent_mean(recent) if recent else None)
         save_policy(policy_path(out, at_step), ts["actor"], identity, h)
 
     def save_checkpoint() -> None:
         buffer.save(out / "replay")
         save_msgpack(ckpt_path, {"train_state": serialization.to_state_dict(ts), "step": step, "key": np.asarray(key),
-                                 "next_policy": next_policy, "next_ckpt": next_ckpt,
-                                 "recent_returns": np.asarray(recent[-100:], np.float64),
+                                 **schedule.state(), "recent_returns": np.asarray(recent[-100:], np.float64),
                                  "config": json.dumps(dataclasses.asdict(cfg)), "task": task_key(scenario, conf)})
 
+    schedule = SaveSchedule(out, cfg.policy_every, cfg.checkpoint_every, save_policy_file, save_checkpoint, raw)
     logger = RunLogger(out, steps, step, quiet)
     pad = obs_pad_mask(spec.obs_sizes, O)
     obs, state, _ = env.reset(seed=cfg.seed * 100_003 + step)
@@ -266,9 +266,7 @@ def train(task: str, out: str | Path, steps: int, config: MATD3Config | None = N
     t_start, last_log = time.time(), step
     try:
         while step < steps:
-            if step >= next_policy:
-                save_policy_file(step)
-                next_policy += cfg.policy_every
+            schedule.before_update(step)
             if step < cfg.warmup_steps:
                 a = rng.uniform(-1, 1, (E, N, A)).astype(np.float32) * action_mask
             else:
@@ -297,16 +295,12 @@ def train(task: str, out: str | Path, steps: int, config: MATD3Config | None = N
             if step - last_log >= 5000 or step >= steps:
                 last_log = step
                 m = {k: float(v) for k, v in info.items()}
-                m["return_mean"] = float(np.mean(recent[-20:])) if recent else float("nan")
+                m["return_mean"] = recent_mean(recent)
                 logger.log(step, m)
-            if step >= next_ckpt:
-                save_checkpoint()
-                next_ckpt += cfg.checkpoint_every
-        if not policy_path(out, step).exists():
-            save_policy_file(step)
-        save_checkpoint()
+            schedule.after_update(step)
+        schedule.finish(step)
     finally:
         logger.close()
         env.close()
-    return {"env_steps": step, "return_mean": float(np.mean(recent[-20:])) if recent else float("nan"),
+    return {"env_steps": step, "return_mean": recent_mean(recent),
             "wall_s": time.time() - t_start}

@@ -27,9 +27,9 @@ from typing import Annotated, Any
 import annotated_types as at
 import numpy as np
 
-from omiga.behaviour.common import (PPOSchedule, RunLogger, RunningMeanStd, actor_init, actor_mean, clean_obs, clipped_surrogate,
-                                    gae_advantages, obs_pad_mask, open_run, parse_task, policy_path, save_msgpack, save_policy,
-                                    task_key)
+from omiga.behaviour.common import (PPOSchedule, RunLogger, RunningMeanStd, SaveSchedule, actor_init, actor_mean, clean_obs,
+                                    clipped_surrogate, gae_advantages, obs_pad_mask, open_run, parse_task, policy_path,
+                                    recent_mean, save_msgpack, save_policy, task_key)
 from omiga.config import Activation, NonNegativeFloat, PositiveFloat, PositiveInt, UnitInterval, Widths, config_class
 from omiga.errors import OmigaInputError
 
@@ -255,31 +255,30 @@ def train(task: str, out: str | Path, steps: int, config: PPOConfig | None = Non
     key, k_init = jax.random.split(key)
     ts = init(k_init)
     obs_rms, state_rms, ret_rms = RunningMeanStd((N, O)), RunningMeanStd((S,)), RunningMeanStd(())
-    step, update_idx, next_policy, next_ckpt = 0, 0, 0, cfg.checkpoint_every
+    step, update_idx = 0, 0
     recent: list[float] = []
     if raw is not None:
         ts = serialization.from_state_dict(ts, raw["train_state"])
         obs_rms.load_state_dict(raw["obs_rms"]); state_rms.load_state_dict(raw["state_rms"]); ret_rms.load_state_dict(raw["ret_rms"])
         step, update_idx = int(raw["step"]), int(raw["update_idx"])
         key = np.asarray(raw["key"], np.uint32)
-        next_policy, next_ckpt = int(raw["next_policy"]), int(raw["next_ckpt"])
         recent = [float(x) for x in np.asarray(raw["recent_returns"]).reshape(-1)]
     header = {"task": task_key(scenario, conf), "scenario": scenario, "agent_conf": conf, "trainer": cfg.algo,
               "activation": cfg.activation, "hidden": list(cfg.actor_hidden), "obs_sizes": list(spec.obs_sizes),
               "action_sizes": list(spec.action_sizes), "squash": "none"}
 
     def save_policy_file(at_step: int) -> None:
-        h = dict(header, env_steps=at_step, train_return_mean=float(np.mean(recent[-20:])) if recent else None)
+        h = dict(header, env_steps=at_step, train_return_mean=recent_mean(recent) if recent else None)
         save_policy(policy_path(out, at_step), ts["actor"], obs_rms, h)
 
     def save_checkpoint() -> None:
         save_msgpack(ckpt_path, {"train_state": serialization.to_state_dict(ts), "obs_rms": obs_rms.state_dict(),
                                  "state_rms": state_rms.state_dict(), "ret_rms": ret_rms.state_dict(),
                                  "step": step, "update_idx": update_idx, "key": np.asarray(key),
-                                 "next_policy": next_policy, "next_ckpt": next_ckpt,
-                                 "recent_returns": np.asarray(recent[-100:], np.float64),
+                                 **schedule.state(), "recent_returns": np.asarray(recent[-100:], np.float64),
                                  "config": json.dumps(dataclasses.asdict(cfg)), "task": task_key(scenario, conf)})
 
+    schedule = SaveSchedule(out, cfg.policy_every, cfg.checkpoint_every, save_policy_file, save_checkpoint, raw)
     logger = RunLogger(out, steps, step, quiet)
     pad = obs_pad_mask(spec.obs_sizes, O)
     obs, state, _ = env.reset(seed=cfg.seed * 100_003 + update_idx * 977)
@@ -293,9 +292,7 @@ def train(task: str, out: str | Path, steps: int, config: PPOConfig | None = Non
     t_start = time.time()
     try:
         while step < steps:
-            if step >= next_policy:
-                save_policy_file(step)
-                next_policy += cfg.policy_every
+            schedule.before_update(step)
             raw_obs, raw_state = [], []
             ret_std = math.sqrt(ret_rms.var + 1e-8) if cfg.scale_rewards else 1.0
             for t in range(T):
@@ -334,17 +331,13 @@ def train(task: str, out: str | Path, steps: int, config: PPOConfig | None = Non
             update_idx += 1
             recent = recent[-100:]
             metrics = {k: float(v) for k, v in info.items()}
-            metrics["return_mean"] = float(np.mean(recent[-20:])) if recent else float("nan")
+            metrics["return_mean"] = recent_mean(recent)
             metrics["lr_frac"] = lr_frac
             logger.log(step, metrics)
-            if step >= next_ckpt:
-                save_checkpoint()
-                next_ckpt += cfg.checkpoint_every
-        if not policy_path(out, step).exists():
-            save_policy_file(step)
-        save_checkpoint()
+            schedule.after_update(step)
+        schedule.finish(step)
     finally:
         logger.close()
         env.close()
-    return {"env_steps": step, "return_mean": float(np.mean(recent[-20:])) if recent else float("nan"),
+    return {"env_steps": step, "return_mean": recent_mean(recent),
             "wall_s": time.time() - t_start}

@@ -59,8 +59,8 @@ from typing import Any, Literal
 
 import numpy as np
 
-from omiga.behaviour.common import (PPOSchedule, RunLogger, clipped_surrogate, gae_advantages, load_msgpack, open_run, policy_path,
-                                    save_msgpack)
+from omiga.behaviour.common import (PPOSchedule, RunLogger, SaveSchedule, clipped_surrogate, gae_advantages, load_msgpack, open_run,
+                                    policy_path, save_msgpack)
 from omiga.config import NonNegativeFloat, PositiveFloat, PositiveInt, UnitInterval, Widths, config_class
 from omiga.errors import OmigaInputError
 
@@ -507,11 +507,11 @@ def train(task_name: str, out: str | Path, steps: int, config: SmaxPPOConfig | N
     total_updates = -(-steps // per_update)
     update, optimiser = make_update(task, net, cfg, total_updates)
     runner = _runner_template(task, net, cfg, optimiser, jax.random.PRNGKey(cfg.seed))
-    step, next_policy, next_ckpt = 0, 0, cfg.checkpoint_every
+    step = 0
     recent: dict[str, list[float]] = {"return": [], "win": []}   # per-update figures of the last updates
     if raw is not None:
         runner = serialization.from_state_dict(runner, raw["runner"])
-        step, next_policy, next_ckpt = int(raw["step"]), int(raw["next_policy"]), int(raw["next_ckpt"])
+        step = int(raw["step"])
         recent = json.loads(raw["recent"])
 
     def summary() -> tuple[float | None, float | None]:
@@ -527,16 +527,15 @@ def train(task_name: str, out: str | Path, steps: int, config: SmaxPPOConfig | N
 
     def save_checkpoint() -> None:
         save_msgpack(ckpt_path, {"runner": serialization.to_state_dict(jax.device_get(runner)), "step": step,
-                                 "next_policy": next_policy, "next_ckpt": next_ckpt, "recent": json.dumps(recent),
+                                 **schedule.state(), "recent": json.dumps(recent),
                                  "config": json.dumps(dataclasses.asdict(cfg)), "task": task_name})
 
+    schedule = SaveSchedule(out, cfg.policy_every, cfg.checkpoint_every, save_policy_file, save_checkpoint, raw)
     logger = RunLogger(out, steps, step, quiet)
     started = time.time()
     try:
         while step < steps:
-            if step >= next_policy:
-                save_policy_file(step)
-                next_policy += cfg.policy_every
+            schedule.before_update(step)
             runner, info = update(runner)
             info = {k: float(v) for k, v in jax.device_get(info).items()}
             step += per_update
@@ -549,12 +548,8 @@ def train(task_name: str, out: str | Path, steps: int, config: SmaxPPOConfig | N
             ret, win = summary()
             logger.log(step, {**info, "episodes": episodes, "return_mean": float("nan") if ret is None else ret,
                               "win_rate": float("nan") if win is None else win})
-            if step >= next_ckpt:
-                save_checkpoint()
-                next_ckpt += cfg.checkpoint_every
-        if not policy_path(out, step).exists():
-            save_policy_file(step)
-        save_checkpoint()
+            schedule.after_update(step)
+        schedule.finish(step)
     finally:
         logger.close()
     ret, win = summary()
