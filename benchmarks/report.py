@@ -1,6 +1,6 @@
 """Render the benchmark records as the markdown tables of benchmarks/README.md, docs/algorithms/README.md and
 docs/smax.md (never typed by hand): the speed benchmarks' JSON here, and the run records of
-``omiga bench baselines`` under results/records.
+``omiga bench baselines``, ``table1-smac`` and ``mixed-smac`` under results/records.
 
     python benchmarks/report.py            # print the tables
     python benchmarks/report.py --write    # replace the generated blocks in those files
@@ -20,7 +20,7 @@ from omiga.bench.speed_tables import algorithm_speed_table, speed_table
 HERE = Path(__file__).resolve().parent
 SMAX_DOC = HERE.parent / "docs" / "smax.md"
 ALGORITHMS_README = HERE.parent / "docs" / "algorithms" / "README.md"
-RECORDS = HERE.parent / "results" / "records"   # `omiga bench baselines` writes them
+RECORDS = HERE.parent / "results" / "records"   # `omiga bench` writes them
 
 
 def mixed_precision_table(records: list[dict]) -> str:
@@ -34,15 +34,12 @@ def mixed_precision_table(records: list[dict]) -> str:
     return "\n".join(rows)
 
 
-def baselines_tables(records_dir: Path) -> dict[str, str]:
-    """The ``baselines`` suite's records as two tables, MuJoCo and SMAX rows (``omiga report``'s layout)."""
-    records = prepare(load_records(sorted((records_dir / "baselines" / "reduced").rglob("*.json"))))
-    tables = {}
-    for name, rows in (("mujoco", [r for r in records if r["env"] != "smax"]),
-                       ("smax", [r for r in records if r["env"] == "smax"])):
-        if rows:
-            tables[name] = "\n\n".join([protocol_text(rows), results_table(rows), CELLS_TEXT])
-    return tables
+def suite_table(records_dir: Path, suites: tuple[str, ...], smax: bool) -> str | None:
+    """The reduced-protocol records of ``suites``, their SMAX or their MuJoCo rows, as one table in
+    ``omiga report``'s layout; None while there are none."""
+    paths = [p for suite in suites for p in sorted((records_dir / suite / "reduced").rglob("*.json"))]
+    rows = [r for r in prepare(load_records(paths)) if (r["env"] == "smax") == smax]
+    return "\n\n".join([protocol_text(rows), results_table(rows), CELLS_TEXT]) if rows else None
 
 
 def blocks() -> dict[Path, dict[str, str]]:
@@ -55,11 +52,12 @@ def blocks() -> dict[Path, dict[str, str]]:
     if mixed:
         readme["mixed_precision"] = mixed_precision_table(mixed)
     out = {HERE / "README.md": readme}
-    tables = baselines_tables(RECORDS)
-    if "mujoco" in tables:
-        out[ALGORITHMS_README] = {"baselines": tables["mujoco"]}
-    if "smax" in tables:
-        out[SMAX_DOC] = {"smax_results": tables["smax"]}
+    for target, block, suites, smax in ((ALGORITHMS_README, "baselines", ("baselines",), False),
+                                        (SMAX_DOC, "smax_results", ("baselines",), True),
+                                        (SMAX_DOC, "smax_table1", ("table1-smac", "mixed-smac"), True)):
+        table = suite_table(RECORDS, suites, smax)
+        if table is not None:
+            out.setdefault(target, {})[block] = table
     return out
 
 

@@ -68,7 +68,7 @@ def choose(rows: list[dict], means: dict[str, float]) -> dict[str, dict | None]:
     return chosen
 
 
-def training_curve(task: str, csv_path: Path, chosen: dict[str, dict | None], png: Path) -> None:
+def training_curve(task: str, csv_path: Path, chosen: dict[str, dict | None], png: Path, trainer: str = "MAPPO") -> None:
     """Return and win rate of the episodes finished in each update, against environment steps."""
     import csv
 
@@ -87,7 +87,7 @@ def training_curve(task: str, csv_path: Path, chosen: dict[str, dict | None], pn
             for ax in (ax_r, ax_w):
                 ax.axvline(row["step"] / 1e6, color="#aa3377", lw=0.8, ls="--")
             ax_r.annotate(quality, (row["step"] / 1e6, ax_r.get_ylim()[1]), fontsize=7, rotation=90, va="top")
-    ax_r.set(xlabel="env steps (M)", ylabel="return (last 10 updates)", title=f"{task}: MAPPO training")
+    ax_r.set(xlabel="env steps (M)", ylabel="return (last 10 updates)", title=f"{task}: {trainer} training")
     ax_w.set(xlabel="env steps (M)", ylabel="win rate % (last 10 updates)")
     fig.tight_layout()
     fig.savefig(png, metadata={"Software": None})
