@@ -13,6 +13,7 @@ import csv
 import json
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -322,8 +323,8 @@ class SaveSchedule:
     trainer's own writers; ``save_checkpoint`` may call :meth:`state`.
     """
 
-    def __init__(self, run: Path, policy_every: int, checkpoint_every: int, save_policy_file, save_checkpoint,
-                 resumed: dict[str, Any] | None = None):
+    def __init__(self, run: Path, policy_every: int, checkpoint_every: int, save_policy_file: Callable[[int], None],
+                 save_checkpoint: Callable[[], None], resumed: dict[str, Any] | None = None):
         self.run, self.policy_every, self.checkpoint_every = Path(run), policy_every, checkpoint_every
         self.save_policy_file, self.save_checkpoint = save_policy_file, save_checkpoint
         self.next_policy, self.next_ckpt = 0, checkpoint_every
