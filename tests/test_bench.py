@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import fcntl
 import json
+import multiprocessing
 import os
 import signal
 import subprocess
@@ -16,7 +17,8 @@ import pytest
 from helpers import jax_cache_env, save_hopper_shaped_dataset
 
 from omiga.bench.records import load_records, read_record, record_path
-from omiga.bench.runner import LOCK_FILE, WALL_FILE, _train_seconds, cell_state, is_recorded, run_dir_of, run_sweep, train_cell
+from omiga.bench.runner import (LOCK_FILE, WALL_FILE, _pinned_pool, _train_seconds, cell_state, core_slices, is_recorded,
+                                run_dir_of, run_sweep, train_cell)
 from omiga.bench.suites import PROTOCOLS, get_suite, load_suite_file, named_suites
 from omiga.errors import OmigaInputError
 
@@ -256,3 +258,34 @@ def test_ray_backend_on_a_local_ray_instance(tmp_path, monkeypatch):
     records = load_records([tmp_path / "records"])
     assert sorted((r["algo"], r["seed"]) for r in records) == [("bc", 0), ("bc", 1)]
     assert all(r["final"]["step"] == STEPS and [e["step"] for e in r["evaluations"]] == [100, 200] for r in records)
+
+
+@pytest.mark.parametrize(("cores", "workers", "sizes"), [(2, 2, [1, 1]), (16, 2, [8, 8]), (5, 2, [3, 2]), (16, 3, [6, 5, 5])])
+def test_core_slices_split_the_cpus_into_disjoint_near_equal_parts(cores, workers, sizes):
+    slices = core_slices(list(range(10, 10 + cores)), workers)
+    assert [len(s) for s in slices] == sizes
+    assert set().union(*slices) == set(range(10, 10 + cores))
+    assert sum(len(s) for s in slices) == cores   # disjoint
+
+
+def test_core_slices_with_more_workers_than_cpus_share_them_round_robin():
+    assert core_slices([4, 7], 3) == [{4}, {7}, {4}]
+
+
+def _affinity(barrier) -> tuple[int, frozenset[int]]:
+    barrier.wait(timeout=120)   # both tasks run at once, so on both workers
+    return os.getpid(), frozenset(os.sched_getaffinity(0))
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="no CPU affinity on this OS")
+def test_process_pool_workers_are_bound_to_their_own_cpu_slice():
+    expected = [frozenset(s) for s in core_slices(sorted(os.sched_getaffinity(0)), 2)]
+    pool = _pinned_pool(2)
+    with multiprocessing.get_context("spawn").Manager() as manager:
+        barrier = manager.Barrier(2)
+        try:
+            seen = dict(f.result(timeout=180) for f in [pool.submit(_affinity, barrier) for _ in range(2)])
+        finally:
+            pool.shutdown()
+    assert len(seen) == 2
+    assert sorted(seen.values(), key=sorted) == sorted(expected, key=sorted)

@@ -406,12 +406,3 @@ class RunLogger:
     def close(self) -> None:
         self.bar.close()
         self.writer.close()
-
-
-def configure_single_thread() -> None:
-    """Ask XLA and BLAS to use one thread (call before importing jax); harmless if already set."""
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_cpu_multi_thread_eigen" not in flags:
-        os.environ["XLA_FLAGS"] = (flags + " --xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1").strip()
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ.setdefault(var, "1")

@@ -10,7 +10,8 @@ one checkpoint interval per running cell and never leaves half a record.
 
 Backends:
 
-- ``local`` (default): cells one after another in this process, or ``workers`` processes at a time;
+- ``local`` (default): cells one after another in this process, or ``workers`` processes at a time, each
+  bound to its own slice of the CPUs;
 - ``ray``: every cell is a Ray task (``num_cpus=cpus_per_run``) on the cluster at ``address`` (Ray's own
   address syntax: ``auto``, ``ray://head:10001``...; none starts a local instance). Every node needs omiga
   and the datasets; run folders live on the node that trains the cell (a shared file system lets any
@@ -318,6 +319,35 @@ def _ray_submit(address: str | None, cpus_per_run: float) -> tuple[Any, int]:
     return (lambda *args: remote.remote(*args).future()), slots
 
 
+def core_slices(cores: list[int], workers: int) -> list[set[int]]:
+    """Split the CPUs this process may use into ``workers`` disjoint, near-equal slices (with more workers than
+    CPUs, worker ``i`` gets CPU ``i mod len(cores)``)."""
+    if workers >= len(cores):
+        return [{cores[i % len(cores)]} for i in range(workers)]
+    size, extra = divmod(len(cores), workers)
+    starts = [i * size + min(i, extra) for i in range(workers + 1)]
+    return [set(cores[starts[i]:starts[i + 1]]) for i in range(workers)]
+
+
+def _pin_to_slice(slices: Any) -> None:
+    """Process-pool initialiser: bind this worker to the next free CPU slice before it imports JAX. XLA sizes its
+    CPU thread pool by the CPUs a process may use and ignores ``intra_op_parallelism_threads``, so unpinned
+    workers would each start one thread per core and fight over them."""
+    os.sched_setaffinity(0, slices.get())
+
+
+def _pinned_pool(workers: int) -> concurrent.futures.ProcessPoolExecutor:
+    """``workers`` spawned processes, each bound to its own slice of this process's CPUs (where the OS can)."""
+    context = multiprocessing.get_context("spawn")
+    if not hasattr(os, "sched_setaffinity"):   # macOS, Windows: no CPU affinity; XLA shares the cores
+        return concurrent.futures.ProcessPoolExecutor(workers, mp_context=context)
+    slices = context.Queue()
+    for cpus in core_slices(sorted(os.sched_getaffinity(0)), workers):
+        slices.put(cpus)
+    return concurrent.futures.ProcessPoolExecutor(workers, mp_context=context, initializer=_pin_to_slice,
+                                                  initargs=(slices,))
+
+
 def run_sweep(suite: Suite, protocol: str = "reduced", runs_dir: str | Path = "runs/bench",
               records_dir: str | Path = "results/records", backend: Backend = "local", workers: int = 1,
               address: str | None = None, cpus_per_run: float = 1.0, progress: bool = True,
@@ -354,7 +384,7 @@ def run_sweep(suite: Suite, protocol: str = "reduced", runs_dir: str | Path = "r
             submit, slots = _ray_submit(address, cpus_per_run)
             outcomes = _futures(submit, tasks, suite.name, protocol, display, slots)
         elif workers > 1:
-            pool = concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
+            pool = _pinned_pool(workers)
             outcomes = _futures(functools.partial(pool.submit, train_cell), tasks, suite.name, protocol, display, workers)
         else:
             outcomes = _sequential(tasks, suite.name, protocol, display)

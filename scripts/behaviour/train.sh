@@ -10,7 +10,7 @@ REPO=$(cd "$(dirname "$0")/../.." && pwd)
 RUNS=${OMIGA_RUNS:-$REPO/runs/behaviour}
 OUT="$RUNS/${OMIGA_RUN_NAME:-$(echo "$TASK" | tr 'A-Z' 'a-z')-$ALGO}"
 mkdir -p "$OUT"
-export XLA_FLAGS="--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+# taskset binds the run to one core: XLA sizes its thread pool by the CPUs a process may use.
 export OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1
 RESUME=""
 [ -f "$OUT/checkpoint.msgpack" ] && RESUME="--resume"
