@@ -191,14 +191,13 @@ def test_a_record_of_another_step_count_is_not_done(tmp_path, tiny_suite):
 
 
 def test_suites_share_the_run_folder_of_the_same_training():
-    """precision's float32 OMIGA cells are table1-mujoco's depth cells; alpha 10 (the default) on HalfCheetah is
-    ablation-w's OMIGA; a real change of setting or protocol is a folder of its own."""
+    """alpha 10 (the default) on HalfCheetah is ablation-w's OMIGA; precision's compute dtypes, and a real change
+    of setting or protocol, are folders of their own."""
     suites = named_suites()
-    depth = {c.run_key for c in suites["table1-mujoco"].cells("reduced") if c.algo == "omiga" and c.protocol.steps == 1_000_000}
     precision = suites["precision"].cells("reduced")
     fp32 = {c.run_key for c in precision if dict(c.overrides)["compute_dtype"] == "float32"}
     bf16 = {c.run_key for c in precision if dict(c.overrides)["compute_dtype"] == "bfloat16"}
-    assert len(depth) == 6 and fp32 == depth and not bf16 & depth and len(bf16) == 6
+    assert len(fp32) == 6 and len(bf16) == 6 and not fp32 & bf16
     ablation = {c.run_key for c in suites["ablation-w"].cells("reduced") if c.algo == "omiga"}
     alpha = {dict(c.overrides)["alpha"]: c.run_key for c in suites["alpha"].cells("reduced")
              if c.dataset == "halfcheetah-6x1-medium-lite"}

@@ -210,6 +210,11 @@ BASELINE_DATASETS = {
 """The ``baselines`` suite's datasets: a MuJoCo task each where OMIGA is above and below its data at short
 budgets, and the SMAX map with every quality."""
 ABLATION_ALGOS = ("omiga", "omiga-w/o-w", "omiga-local-w")
+DTYPE_OVERRIDES = ({"compute_dtype": "float32"}, {"compute_dtype": "bfloat16"})
+PRECISION_REDUCED = Protocol(steps=200_000, seeds=(0, 1, 2), eval_every=20_000, checkpoint_every=10_000)
+"""``precision``'s reduced protocol: long enough for OMIGA's returns on the full medium and medium-replay
+datasets to level off (hopper-3x1-medium reaches its data's return by 50k steps), short enough that the
+comparison decides the default compute dtype before the 1e6-step depth cells of ``table1-mujoco`` train."""
 ALPHAS = (0.5, 2.0, 10.0, 50.0)
 
 
@@ -245,11 +250,12 @@ def named_suites() -> dict[str, Suite]:
             "medium and medium-replay lite datasets only, 50k steps instead of 1e6, 3 seeds instead of 5"),
         Suite("precision", "float32 vs bfloat16 matmuls (float32 accumulation): OMIGA on 3 tasks x 2 qualities", {
             "full": (Group(("omiga",), _datasets(MUJOCO_TASKS, ("medium", "medium-replay"), lite=False), FULL,
-                           overrides=({"compute_dtype": "float32"}, {"compute_dtype": "bfloat16"})),),
-            "reduced": (Group(("omiga",), _datasets(MUJOCO_TASKS, ("medium", "medium-replay"), lite=False), long,
-                              overrides=({"compute_dtype": "float32"}, {"compute_dtype": "bfloat16"})),)},
-            "3 seeds instead of 5, evaluated every 50k; the float32 cells are table1-mujoco's depth cells of OMIGA "
-            "(the same run folders: one training serves both suites)"),
+                           overrides=DTYPE_OVERRIDES),),
+            "reduced": (Group(("omiga",), _datasets(MUJOCO_TASKS, ("medium", "medium-replay"), lite=False),
+                              PRECISION_REDUCED, overrides=DTYPE_OVERRIDES),)},
+            "200k steps instead of 1e6, 3 seeds instead of 5, evaluated every 20k (one core trains the 6 float32 "
+            "cells in about 9 hours, the bfloat16 ones in about 4; at 1e6 steps the float32 half alone would take "
+            "about 45)"),
         Suite("baselines", "Every algorithm on one dataset of each kind the baselines were first compared on "
                            "(docs/algorithms/README.md; docs/smax.md for the SMAX rows)", {
             "full": (Group(mujoco_algos, BASELINE_DATASETS["full"], FULL),),
