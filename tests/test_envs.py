@@ -88,3 +88,29 @@ def test_evaluation_in_real_mamujoco(obs_mode):
     np.testing.assert_array_equal(first.returns, second.returns)
     assert np.isfinite(first.returns).all()
     assert not np.allclose(first.returns[0], first.returns[1])  # different seeds, different policies
+
+
+def test_mujoco_compiler_warnings_become_one_python_warning(tmp_path, monkeypatch, capfd):
+    """gymnasium-robotics' HalfCheetah model trips MuJoCo's deprecated-`settotalmass` warning at every compile:
+    making copies gives one MuJoCoWarning, nothing printed, no MUJOCO_LOG.TXT in the working directory, and the
+    caller's own MuJoCo warning handler back in place afterwards."""
+    import mujoco
+
+    from omiga.envs import mamujoco
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(mamujoco, "_WARNED", set())
+    own_handler_calls: list[str] = []
+    mujoco.set_mju_user_warning(own_handler_calls.append)
+    try:
+        with pytest.warns(mamujoco.MuJoCoWarning, match="settotalmass") as caught:
+            for _ in range(2):
+                make_vec_env("mamujoco", "HalfCheetah", "6x1", num_envs=2)
+        restored = mujoco.get_mju_user_warning()
+    finally:
+        mujoco.set_mju_user_warning(None)
+    assert len([w for w in caught if issubclass(w.category, mamujoco.MuJoCoWarning)]) == 1
+    assert restored is not None and own_handler_calls == []
+    printed = capfd.readouterr()
+    assert "settotalmass" not in printed.out + printed.err
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists()

@@ -12,7 +12,7 @@ from __future__ import annotations
 import contextlib
 import io
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 
 import numpy as np
 
@@ -22,6 +22,36 @@ from omiga.errors import OmigaInputError
 SCENARIOS = ("Ant", "HalfCheetah", "Hopper", "Humanoid", "HumanoidStandup", "Reacher", "Swimmer", "Pusher",
              "Walker2d", "InvertedPendulum", "InvertedDoublePendulum", "ManySegmentSwimmer", "ManySegmentAnt",
              "CoupledHalfCheetah")
+
+
+_WARNED: set[str] = set()
+
+
+class MuJoCoWarning(UserWarning):
+    """A warning MuJoCo's model compiler gave while an environment was made."""
+
+
+@contextlib.contextmanager
+def mujoco_warnings_as_python() -> Iterator[None]:
+    """Route MuJoCo's C-level warnings to Python's ``warnings`` while the block runs.
+
+    MuJoCo's default handler prints each warning with every model compile and appends it to
+    ``MUJOCO_LOG.TXT`` in the working directory; gymnasium-robotics' HalfCheetah model uses the
+    deprecated ``settotalmass`` attribute, so a dataset build printed it once per environment copy.
+    Here each message becomes one Python warning per process (which a filter can silence)."""
+    import mujoco
+
+    messages: list[str] = []
+    previous = mujoco.get_mju_user_warning()
+    mujoco.set_mju_user_warning(messages.append)
+    try:
+        yield
+    finally:
+        mujoco.set_mju_user_warning(previous)
+        for message in dict.fromkeys(messages):
+            if message not in _WARNED:   # not the warnings registry: every catch_warnings() resets it
+                _WARNED.add(message)
+                warnings.warn(f"MuJoCo: {message}", MuJoCoWarning, stacklevel=3)
 
 
 def make_parallel_env(scenario: str, agent_conf: str, agent_obsk: int | None = 1, episode_limit: int = 1000):
@@ -34,6 +64,7 @@ def make_parallel_env(scenario: str, agent_conf: str, agent_obsk: int | None = 1
         warnings.simplefilter("ignore")
         from gymnasium_robotics import mamujoco_v1
 
+    with mujoco_warnings_as_python():
         try:
             return mamujoco_v1.parallel_env(scenario, agent_conf, agent_obsk=agent_obsk, max_episode_steps=episode_limit)
         except Exception as error:  # gymnasium-robotics raises bare Exceptions for unknown layouts
