@@ -163,6 +163,8 @@ def test_sweep_killed_midway_resumes_without_losing_or_duplicating_records(tmp_p
         resumed = read_record(record_path(records, "tiny", "custom", cells[0].slug, seed))
         fresh = read_record(record_path(tmp_path / "clean-records", "tiny", "custom", cells[0].slug, seed))
         assert resumed["evaluations"] == fresh["evaluations"]
+        # it/s depends on the cores XLA may use: the record names them (this process's affinity)
+        assert f"{len(os.sched_getaffinity(0))} of {os.cpu_count()} CPU cores" in fresh["device"]
 
     again = _bench(tiny_suite, runs, records)
     output, _ = again.communicate(timeout=300)

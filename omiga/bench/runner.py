@@ -125,7 +125,10 @@ def _device() -> str:
     import jax
 
     device = jax.devices()[0]
-    return f"{device.platform} ({device.device_kind}, {os.cpu_count()} CPU cores)"
+    total = os.cpu_count()
+    usable = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else total
+    # XLA's CPU thread pool follows the affinity (see core_slices), so it/s depends on the usable cores
+    return f"{device.platform} ({device.device_kind}, {usable} of {total} CPU cores)"
 
 
 def _dataset_identity(dataset: str, metadata: dict[str, Any]) -> tuple[str, str]:
