@@ -231,10 +231,11 @@ def test_precision_verdict_follows_welchs_test() -> None:
     assert close["t"] == pytest.approx(welch_t) and close["difference"] == pytest.approx(3.0)
     assert report.verdict(close).startswith("agree within seed noise")
     assert report.verdict(worse).startswith("differ beyond seed noise: bfloat16 lower by 500.0")
-    records = [make_record("precision", "hopper-3x1-medium-lite", "omiga", s, {"compute_dtype": d}, -500.0 * (d == "bfloat16"))
-               for d in report.DTYPES for s in SEEDS]
+    records = [{**make_record("precision", "hopper-3x1-medium-lite", "omiga", s, {"compute_dtype": d}, -500.0 * (d == "bfloat16")),
+                "iterations_per_s": 140.0 if d == "bfloat16" else 50.0} for d in report.DTYPES for s in SEEDS]
     text = report.precision_section(report.prepare(records))
     assert "Welch's t-test" in text and "- hopper-3x1-medium-lite (omiga): differ beyond seed noise" in text
+    assert "| 50 / 140 (2.80x) |" in text   # the training speed of both sides, from the records
 
 
 def test_foreign_or_broken_files_stop_with_one_line_naming_them(tmp_path: Path) -> None:

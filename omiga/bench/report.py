@@ -335,9 +335,24 @@ def precision_comparisons(records: list[Record]) -> list[dict[str, Any]]:
         if len(fp32) > 1 and len(bf16) > 1:
             test = scipy.stats.ttest_ind(bf16, fp32, equal_var=False)
             t, p, df = float(test.statistic), float(test.pvalue), float(test.df)
+        speed = {dtype: _median_speed(runs) for dtype, runs in by_dtype.items()}
         comparisons.append({"dataset": dataset, "name": name, "float32": fp32, "bfloat16": bf16,
-                            "difference": float(bf16.mean() - fp32.mean()), "t": t, "p": p, "df": df})
+                            "difference": float(bf16.mean() - fp32.mean()), "t": t, "p": p, "df": df,
+                            "iterations_per_s": speed})
     return comparisons
+
+
+def _median_speed(runs: list[Record]) -> float | None:
+    """The median training it/s of a cell's records (one value per run folder; None when unrecorded)."""
+    rates = [r["iterations_per_s"] for r in runs if r.get("iterations_per_s")]
+    return float(np.median(rates)) if rates else None
+
+
+def _speed_cell(speed: dict[str, float | None]) -> str:
+    fp32, bf16 = speed.get("float32"), speed.get("bfloat16")
+    if not fp32 or not bf16:
+        return "-"
+    return f"{fp32:.0f} / {bf16:.0f} ({bf16 / fp32:.2f}x)"
 
 
 def verdict(comparison: dict[str, Any]) -> str:
@@ -357,10 +372,12 @@ def precision_section(records: list[Record]) -> str | None:
     if not comparisons:
         return None
     rows = [_row(["dataset", "algorithm", "seeds (fp32 / bf16)", "float32 final return", "bfloat16 final return",
-                  "difference (bf16 - fp32)", "Welch t", "df", "p (two-sided)"]), "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+                  "difference (bf16 - fp32)", "Welch t", "df", "p (two-sided)", "it/s fp32 / bf16 (speed-up)"]),
+            "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for c in comparisons:
         rows.append(_row([c["dataset"], c["name"], f"{len(c['float32'])} / {len(c['bfloat16'])}", _pm(c["float32"]),
-                          _pm(c["bfloat16"]), f"{c['difference']:+.1f}", f"{c['t']:+.2f}", f"{c['df']:.1f}", f"{c['p']:.3f}"]))
+                          _pm(c["bfloat16"]), f"{c['difference']:+.1f}", f"{c['t']:+.2f}", f"{c['df']:.1f}", f"{c['p']:.3f}",
+                          _speed_cell(c["iterations_per_s"])]))
     verdicts = "\n".join(f"- {c['dataset']} ({c['name']}): {verdict(c)}" for c in comparisons)
     return ("Test: Welch's t-test on the final return per seed, bfloat16 against float32 (unequal variances, "
             "Welch–Satterthwaite degrees of freedom, two-sided; `scipy.stats.ttest_ind(equal_var=False)`). "
