@@ -24,6 +24,7 @@ import optax
 from flax import struct
 
 from omiga.config import ComputeDtype, Discount, PositiveFloat, PositiveInt, UnitInterval, Widths, config_class
+from omiga.envs.base import action_mask
 
 Params = Any
 Metrics = dict[str, jnp.ndarray]
@@ -53,7 +54,7 @@ class LearnerSpec:
 
     def action_mask(self) -> np.ndarray:
         """[N, A] float mask of each agent's real action dimensions (continuous actions)."""
-        return (np.arange(self.action_dim)[None, :] < np.asarray(self.action_sizes)[:, None]).astype(np.float32)
+        return action_mask(self.action_sizes)
 
 
 # ------------------------------------------------------------------------------- shared config fields

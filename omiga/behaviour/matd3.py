@@ -222,9 +222,7 @@ def train(task: str, out: str | Path, steps: int, config: MATD3Config | None = N
     env = MaMuJoCoVecEnv(scenario, conf, cfg.num_envs)
     spec = env.spec
     N, O, A, S, E = spec.num_agents, spec.obs_dim, spec.action_dim, spec.state_dim, cfg.num_envs
-    action_mask = np.zeros((N, A), np.float32)
-    for i, size in enumerate(spec.action_sizes):
-        action_mask[i, :size] = 1
+    action_mask = spec.action_mask()
     init, act, update = _build_functions(cfg, N, O, S, A, action_mask)
     key = jax.random.PRNGKey(cfg.seed)
     key, k_init = jax.random.split(key)

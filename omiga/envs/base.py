@@ -9,6 +9,13 @@ from typing import Any, Protocol
 import numpy as np
 
 
+def action_mask(action_sizes: Sequence[int]) -> np.ndarray:
+    """[N, A] float mask of each agent's real action dimensions, A the largest size (continuous actions are
+    zero-padded to A)."""
+    sizes = np.asarray(action_sizes)
+    return (np.arange(sizes.max())[None, :] < sizes[:, None]).astype(np.float32)
+
+
 @dataclass(frozen=True)
 class EnvSpec:
     """Sizes of a multi-agent task, shared by environments, datasets and learners.
@@ -44,6 +51,10 @@ class EnvSpec:
     @property
     def action_dim(self) -> int:
         return max(self.action_sizes)
+
+    def action_mask(self) -> np.ndarray:
+        """[N, A] float mask of each agent's real action dimensions (:func:`action_mask`)."""
+        return action_mask(self.action_sizes)
 
     @property
     def name(self) -> str:
