@@ -45,6 +45,7 @@ ALGO_ORDER = ("bc", "bcq-ma", "cql-ma", "icq", "omar", "omiga", "omiga-w/o-w", "
 ABLATION_SUITE = "ablation-w"
 DTYPES = ("float32", "bfloat16")
 SIGNIFICANCE = 0.05
+SETTLE_WINDOW = 3   # evaluations compared with the ones before them to tell whether returns have levelled off
 # Aggregates of a [runs, datasets] matrix of normalised scores (0-100, so the optimality gap's threshold is 100).
 AGGREGATES: dict[str, Callable[[np.ndarray], float]] = {
     "IQM": metrics.aggregate_iqm, "mean": metrics.aggregate_mean, "median": metrics.aggregate_median,
@@ -338,8 +339,33 @@ def precision_comparisons(records: list[Record]) -> list[dict[str, Any]]:
         speed = {dtype: _median_speed(runs) for dtype, runs in by_dtype.items()}
         comparisons.append({"dataset": dataset, "name": name, "float32": fp32, "bfloat16": bf16,
                             "difference": float(bf16.mean() - fp32.mean()), "t": t, "p": p, "df": df,
-                            "iterations_per_s": speed})
+                            "iterations_per_s": speed, "drift": {d: late_drift(runs) for d, runs in by_dtype.items()}})
     return comparisons
+
+
+def late_drift(runs: list[Record], window: int = SETTLE_WINDOW) -> tuple[float, float, int] | None:
+    """Whether a cell's returns have levelled off: (drift, seed std, window) with drift the seeds' mean return over
+    their last ``window`` evaluations minus that over the ``window`` before, and seed std the sample std of the
+    final returns; None with fewer than ``2 * window`` evaluations or one seed."""
+    returns = np.array([[e["return_mean"] for e in r["evaluations"]] for r in runs], dtype=float)
+    if returns.shape[1] < 2 * window or len(runs) < 2:
+        return None
+    drift = returns[:, -window:].mean() - returns[:, -2 * window:-window].mean()
+    return float(drift), float(np.std(returns[:, -1], ddof=1)), window
+
+
+def settled_text(comparison: dict[str, Any]) -> str:
+    """Per side, whether the late drift is within the seed std, in words."""
+    parts = []
+    for dtype in DTYPES:
+        found = comparison["drift"].get(dtype)
+        if found is None:
+            parts.append(f"{dtype}: too few evaluations to tell")
+            continue
+        drift, std, window = found
+        state = "levelled off" if abs(drift) <= std else "still moving"
+        parts.append(f"{dtype} {state} (last {window} evaluations {drift:+.1f} on the {window} before; seed std {std:.1f})")
+    return "; ".join(parts)
 
 
 def _median_speed(runs: list[Record]) -> float | None:
@@ -378,11 +404,13 @@ def precision_section(records: list[Record]) -> str | None:
         rows.append(_row([c["dataset"], c["name"], f"{len(c['float32'])} / {len(c['bfloat16'])}", _pm(c["float32"]),
                           _pm(c["bfloat16"]), f"{c['difference']:+.1f}", f"{c['t']:+.2f}", f"{c['df']:.1f}", f"{c['p']:.3f}",
                           _speed_cell(c["iterations_per_s"])]))
-    verdicts = "\n".join(f"- {c['dataset']} ({c['name']}): {verdict(c)}" for c in comparisons)
+    verdicts = "\n".join(f"- {c['dataset']} ({c['name']}): {verdict(c)}; {settled_text(c)}" for c in comparisons)
     return ("Test: Welch's t-test on the final return per seed, bfloat16 against float32 (unequal variances, "
             "Welch–Satterthwaite degrees of freedom, two-sided; `scipy.stats.ttest_ind(equal_var=False)`). "
             f"The sides *agree within seed noise* when p ≥ {SIGNIFICANCE}; with few seeds only a large difference "
-            "can reach significance, so agreement is the absence of evidence of a difference, not proof of equality."
+            "can reach significance, so agreement is the absence of evidence of a difference, not proof of equality. "
+            f"A side has *levelled off* when the seeds' mean return over its last {SETTLE_WINDOW} evaluations is within "
+            "one seed std (of the final returns) of that over the evaluations before them."
             "\n\n" + "\n".join(rows) + "\n\n" + verdicts)
 
 
