@@ -313,3 +313,23 @@ def test_precision_says_whether_each_side_has_levelled_off() -> None:
     short = [make_record("precision", "hopper-3x1-medium-lite", "omiga", s, {"compute_dtype": d}) for d in report.DTYPES for s in SEEDS]
     assert report.late_drift(short[:3]) is None
     assert "float32: too few evaluations to tell" in report.precision_section(report.prepare(short))
+
+
+def test_omiga_is_tested_against_its_data_and_bc_per_dataset() -> None:
+    """OMIGA 120 above BC with a seed std near 15 is above both; shifted onto BC it is level with BC; a dataset
+    without BC has no row; the p-values are scipy's."""
+    import scipy.stats
+
+    records = [make_record("table1-mujoco", "hopper-3x1-medium-lite", a, s) for a in ("bc", "omiga") for s in SEEDS]
+    records += [make_record("table1-mujoco", "ant-2x4-medium-lite", "bc", s) for s in SEEDS]
+    records += [make_record("table1-mujoco", "ant-2x4-medium-lite", "omiga", s, shift=-120.0) for s in SEEDS]
+    records += [make_record("table1-mujoco", "ant-2x4-expert-lite", "omiga", s) for s in SEEDS]
+    text = report.omiga_against_data_and_bc(report.prepare(records))
+    omiga = np.array([final_return("hopper-3x1-medium-lite", "omiga", s) for s in SEEDS])
+    p_data = scipy.stats.ttest_1samp(omiga, 0.8 * 600.0).pvalue
+    (hopper,) = [line for line in text.splitlines() if line.startswith("| hopper-3x1-medium-lite")]
+    assert f"above its data (p = {p_data:.3g})" in hopper and "above BC (p = " in hopper
+    (ant,) = [line for line in text.splitlines() if line.startswith("| ant-2x4-medium-lite")]
+    assert "level with BC (p = 1.000)" in ant
+    assert "ant-2x4-expert-lite" not in text
+    assert report.omiga_against_data_and_bc(report.prepare(records[-3:])) is None

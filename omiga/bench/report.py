@@ -315,6 +315,52 @@ def ablation_bars(records: list[Record]) -> tuple[list[str], dict[str, list[tupl
                       for c in column_order(records)}
 
 
+# ------------------------------------------------------------------------------------------- tests
+def welch(a: np.ndarray, b: np.ndarray) -> tuple[float, float, float]:
+    """Welch's t-test of mean(a) - mean(b) (unequal variances, Welch–Satterthwaite df, two-sided): (t, p, df),
+    NaN where a side has one value or neither varies."""
+    if len(a) < 2 or len(b) < 2:
+        return float("nan"), float("nan"), float("nan")
+    test = scipy.stats.ttest_ind(a, b, equal_var=False)
+    return float(test.statistic), float(test.pvalue), float(test.df)
+
+
+def against(mean_difference: float, p: float, above: str, below: str, level: str) -> str:
+    """A two-sided test's outcome in words: ``above``/``below`` when p < :data:`SIGNIFICANCE`, ``level`` otherwise."""
+    if not np.isfinite(p):
+        return "no test possible"
+    if p >= SIGNIFICANCE:
+        return f"{level} (p = {p:.3f})"
+    return f"{above if mean_difference > 0 else below} (p = {p:.3g})"
+
+
+# ------------------------------------------------------------------------------ OMIGA, its data and BC
+def omiga_against_data_and_bc(records: list[Record]) -> str | None:
+    """Per dataset with both an ``omiga`` and a ``bc`` column (no overrides): whether OMIGA's final return is
+    above its data's mean episode return (one-sample t-test over seeds) and above BC's (Welch's t-test); None
+    when no dataset has both."""
+    cells = group(records, "dataset", "column")
+    rows = []
+    for dataset in dataset_order(records):
+        if (dataset, "omiga") not in cells or (dataset, "bc") not in cells:
+            continue
+        omiga, bc = finals(cells[dataset, "omiga"]), finals(cells[dataset, "bc"])
+        data = float(cells[dataset, "omiga"][0]["behaviour_return"]["mean"])
+        p_data = float(scipy.stats.ttest_1samp(omiga, data).pvalue) if len(omiga) > 1 else float("nan")
+        _, p_bc, _ = welch(omiga, bc)
+        steps = cells[dataset, "omiga"][0]["final"]["step"]
+        rows.append(_row([dataset, f"{steps:,}", f"{data:.1f}", _pm(omiga), _pm(bc),
+                          against(omiga.mean() - data, p_data, "above its data", "below its data", "level with its data"),
+                          against(omiga.mean() - bc.mean(), p_bc, "above BC", "below BC", "level with BC")]))
+    if not rows:
+        return None
+    return ("Final return per seed. Against the data: a one-sample t-test of OMIGA's seeds against the data's mean "
+            "episode return; against BC: Welch's t-test. Two-sided, at p < "
+            f"{SIGNIFICANCE}; with 2 or 3 seeds only large differences show.\n\n"
+            + "\n".join([_row(["dataset", "steps", "data", "OMIGA", "BC", "OMIGA vs data", "OMIGA vs BC"]),
+                          "|---|---:|---:|---:|---:|---|---|", *rows]))
+
+
 # ------------------------------------------------------------------------------------- mixed precision
 def precision_comparisons(records: list[Record]) -> list[dict[str, Any]]:
     """float32 against bfloat16 per dataset (and algorithm with its other overrides): the final returns of both
@@ -332,10 +378,7 @@ def precision_comparisons(records: list[Record]) -> list[dict[str, Any]]:
         if len(by_dtype) < 2:
             continue
         fp32, bf16 = finals(by_dtype["float32"]), finals(by_dtype["bfloat16"])
-        t = p = df = float("nan")
-        if len(fp32) > 1 and len(bf16) > 1:
-            test = scipy.stats.ttest_ind(bf16, fp32, equal_var=False)
-            t, p, df = float(test.statistic), float(test.pvalue), float(test.df)
+        t, p, df = welch(bf16, fp32)
         speed = {dtype: _median_speed(runs) for dtype, runs in by_dtype.items()}
         comparisons.append({"dataset": dataset, "name": name, "float32": fp32, "bfloat16": bf16,
                             "difference": float(bf16.mean() - fp32.mean()), "t": t, "p": p, "df": df,
@@ -567,6 +610,9 @@ def table_section(suite: str, protocol: str, records: list[Record], out_dir: Pat
         figure = figures.ablation_figure(f"{folder}: ablation of w", datasets, bars, score_metric(records)[1])
         figures.save_figure(figure, out_dir / folder / "ablation.png")
         parts += ["### Ablation of w", f"![ablation]({folder}/ablation.png)"]
+    versus = omiga_against_data_and_bc(records)
+    if versus:
+        parts += ["### OMIGA against its data and BC", versus]
     precision = precision_section(records)
     if precision:
         parts += ["### Mixed precision", precision]
