@@ -294,22 +294,29 @@ def test_cli_checks_its_options(capsys: pytest.CaptureFixture[str], tmp_path: Pa
 
 
 def test_precision_says_whether_each_side_has_levelled_off() -> None:
-    """The late drift is the seeds' mean over the last 3 evaluations minus that over the 3 before: a flat curve has
-    levelled off, one that still climbs by more than the seed std has not, and 2 evaluations cannot tell."""
-    def with_curve(record: dict[str, Any], values: list[float]) -> dict[str, Any]:
-        evaluations = [{**record["final"], "step": 1000 * (i + 1), "return_mean": v} for i, v in enumerate(values)]
-        return {**record, "evaluations": evaluations, "final": evaluations[-1]}
+    """Per seed, the mean over the last 3 evaluations minus that over the 3 before, tested against 0 over seeds:
+    a flat curve has levelled off, one that climbs 300 on every seed has not, noisy changes around 0 (+10, -20, +5) have, and
+    2 evaluations cannot tell."""
+    import scipy.stats
 
-    flat = [with_curve(make_record("precision", "hopper-3x1-medium-lite", "omiga", s, {"compute_dtype": "float32"}),
-                       [100.0 + 10 * s] * 6) for s in SEEDS]
-    climbing = [with_curve(make_record("precision", "hopper-3x1-medium-lite", "omiga", s, {"compute_dtype": "bfloat16"}),
-                           [100.0 * (i + 1) + 10 * s for i in range(6)]) for s in SEEDS]
-    assert report.late_drift(flat) == (0.0, pytest.approx(10.0), 3)
-    assert report.late_drift(climbing)[0] == pytest.approx(300.0)
+    def cell(dtype: str, curves: list[list[float]]) -> list[dict[str, Any]]:
+        records = []
+        for s, values in zip(SEEDS, curves):
+            record = make_record("precision", "hopper-3x1-medium-lite", "omiga", s, {"compute_dtype": dtype})
+            evaluations = [{**record["final"], "step": 1000 * (i + 1), "return_mean": v} for i, v in enumerate(values)]
+            records.append({**record, "evaluations": evaluations, "final": evaluations[-1]})
+        return records
+
+    flat = cell("float32", [[100.0 + 10 * s] * 6 for s in SEEDS])
+    climbing = cell("bfloat16", [[100.0 * (i + 1) + 10 * s for i in range(6)] for s in SEEDS])
+    noisy = cell("float32", [[0, 0, 0, 30, 0, 0], [0, 0, 0, 0, 0, -60], [0, 0, 0, 0, 15, 0]])
+    assert report.late_drift(flat) == (0.0, 1.0, 3) and report.late_drift(climbing) == (300.0, 0.0, 3)
+    drift, p, _ = report.late_drift(noisy)
+    assert drift == pytest.approx(-5 / 3) and p == pytest.approx(scipy.stats.ttest_1samp([10, -20, 5], 0).pvalue)
     (found,) = report.precision_comparisons(report.prepare(flat + climbing))
     text = report.settled_text(found)
-    assert "float32 levelled off (last 3 evaluations +0.0 on the 3 before; seed std 10.0)" in text
-    assert "bfloat16 still moving (last 3 evaluations +300.0" in text
+    assert "float32 levelled off (last 3 evaluations +0.0 on the 3 before, p = 1)" in text
+    assert "bfloat16 still moving (last 3 evaluations +300.0 on the 3 before, p = 0)" in text
     short = [make_record("precision", "hopper-3x1-medium-lite", "omiga", s, {"compute_dtype": d}) for d in report.DTYPES for s in SEEDS]
     assert report.late_drift(short[:3]) is None
     assert "float32: too few evaluations to tell" in report.precision_section(report.prepare(short))

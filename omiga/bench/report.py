@@ -387,27 +387,30 @@ def precision_comparisons(records: list[Record]) -> list[dict[str, Any]]:
 
 
 def late_drift(runs: list[Record], window: int = SETTLE_WINDOW) -> tuple[float, float, int] | None:
-    """Whether a cell's returns have levelled off: (drift, seed std, window) with drift the seeds' mean return over
-    their last ``window`` evaluations minus that over the ``window`` before, and seed std the sample std of the
-    final returns; None with fewer than ``2 * window`` evaluations or one seed."""
+    """Whether a cell's returns have levelled off: (drift, p, window). Per seed, the mean return over its last
+    ``window`` evaluations minus that over the ``window`` before; drift is their mean over seeds and p that of a
+    two-sided one-sample t-test of them against 0 (the evaluations' own ups and downs are the noise, not the
+    seeds' spread of final returns). None with fewer than ``2 * window`` evaluations or one seed."""
     returns = np.array([[e["return_mean"] for e in r["evaluations"]] for r in runs], dtype=float)
     if returns.shape[1] < 2 * window or len(runs) < 2:
         return None
-    drift = returns[:, -window:].mean() - returns[:, -2 * window:-window].mean()
-    return float(drift), float(np.std(returns[:, -1], ddof=1)), window
+    changes = returns[:, -window:].mean(axis=1) - returns[:, -2 * window:-window].mean(axis=1)
+    if np.ptp(changes) == 0:   # no spread: the t statistic is 0 or infinite
+        return float(changes[0]), 1.0 if changes[0] == 0 else 0.0, window
+    return float(changes.mean()), float(scipy.stats.ttest_1samp(changes, 0.0).pvalue), window
 
 
 def settled_text(comparison: dict[str, Any]) -> str:
-    """Per side, whether the late drift is within the seed std, in words."""
+    """Per side, whether its late drift is significant, in words."""
     parts = []
     for dtype in DTYPES:
         found = comparison["drift"].get(dtype)
         if found is None:
             parts.append(f"{dtype}: too few evaluations to tell")
             continue
-        drift, std, window = found
-        state = "levelled off" if abs(drift) <= std else "still moving"
-        parts.append(f"{dtype} {state} (last {window} evaluations {drift:+.1f} on the {window} before; seed std {std:.1f})")
+        drift, p, window = found
+        state = "levelled off" if p >= SIGNIFICANCE else "still moving"
+        parts.append(f"{dtype} {state} (last {window} evaluations {drift:+.1f} on the {window} before, p = {p:.3g})")
     return "; ".join(parts)
 
 
@@ -452,8 +455,9 @@ def precision_section(records: list[Record]) -> str | None:
             "Welch–Satterthwaite degrees of freedom, two-sided; `scipy.stats.ttest_ind(equal_var=False)`). "
             f"The sides *agree within seed noise* when p ≥ {SIGNIFICANCE}; with few seeds only a large difference "
             "can reach significance, so agreement is the absence of evidence of a difference, not proof of equality. "
-            f"A side has *levelled off* when the seeds' mean return over its last {SETTLE_WINDOW} evaluations is within "
-            "one seed std (of the final returns) of that over the evaluations before them."
+            f"A side has *levelled off* when its seeds' change of mean return from the {SETTLE_WINDOW} evaluations "
+            f"before the last {SETTLE_WINDOW} to those last ones is not significant (one-sample t-test over seeds, "
+            f"two-sided, p ≥ {SIGNIFICANCE})."
             "\n\n" + "\n".join(rows) + "\n\n" + verdicts)
 
 
