@@ -48,7 +48,7 @@ def mujoco_warnings_as_python() -> Iterator[None]:
         yield
     finally:
         mujoco.set_mju_user_warning(previous)
-        for message in dict.fromkeys(messages):
+        for message in messages:
             if message not in _WARNED:   # not the warnings registry: every catch_warnings() resets it
                 _WARNED.add(message)
                 warnings.warn(f"MuJoCo: {message}", MuJoCoWarning, stacklevel=3)
