@@ -8,7 +8,7 @@ import re
 import pytest
 
 from omiga.datasets import registry as reg
-from omiga.datasets.cards import REPO_ROOT
+from omiga.datasets.cards import REPO_ROOT, card_text, histogram_name
 from omiga.errors import OmigaInputError
 
 REGISTRY = reg.load_registry()
@@ -33,9 +33,9 @@ def test_entry_has_card_checkpoints_and_checksum(name):
     assert re.fullmatch(r"[0-9a-f]{64}", entry["checksum"])
     card = REPO_ROOT / entry["card"]
     assert card.exists(), f"missing card {card}"
-    text = card.read_text()
-    assert entry["checksum"] in text and name in text
-    assert (card.parent / f"{name}_returns.png").exists()
+    # The card is generated from the entry: a hand edit or a re-measured entry without a new card fails here.
+    assert card.read_text() == card_text(name, entry, REGISTRY["tasks"][entry["task"]]), f"{card} is stale"
+    assert (card.parent / histogram_name(name)).exists()
     for policy in _policies(entry["recipe"]):
         assert (reg.CHECKPOINT_ROOT / policy).exists(), f"{name}: missing checkpoint {policy}"
     if entry["recipe"]["kind"] == "replay":

@@ -29,9 +29,33 @@ def histogram_png(returns: np.ndarray, path: Path, title: str) -> None:
     plt.close(fig)
 
 
+def _table_head(entry: dict[str, Any], how: str, digits: int) -> list[str]:
+    """The card table's rows every dataset has, up to the return range (``digits`` decimals for returns)."""
+    r, b = entry["returns"], entry.get("behaviour", {})
+    return [
+        "| field | value |", "|---|---|",
+        f"| behaviour algorithm | {b.get('trainer', '-')} |",
+        f"| behaviour env steps | {b.get('env_steps', '-')} |",
+        f"| behaviour run | {'; '.join(b.get('runs', [])) or '-'} |",
+        f"| recipe | {how} |",
+        f"| transitions | {entry['transitions']:,} |",
+        f"| episodes | {entry['episodes']:,} |",
+        f"| return mean ± std | {r['mean']:.{digits}f} ± {r['std']:.{digits}f} |",
+        f"| return min / max | {r['min']:.{digits}f} / {r['max']:.{digits}f} |",
+    ]
+
+
+def _table_tail(entry: dict[str, Any]) -> list[str]:
+    """The card table's last rows every dataset has: episode ends, checksum and build time."""
+    return [
+        f"| terminal / truncated episode ends | {entry['terminals']} / {entry['truncations']} |",
+        f"| checksum (SHA-256 of the arrays) | `{entry['checksum']}` |",
+        f"| build time (shared 2-core machine, under load) | {entry['build_seconds']:.0f} s |",
+    ]
+
+
 def card_markdown(name: str, entry: dict[str, Any], task_refs: dict[str, Any], histogram_name: str) -> str:
     r = entry["returns"]
-    b = entry.get("behaviour", {})
     rand, exp = task_refs["random_return"], task_refs["expert_return"]
     norm = 100.0 * (r["mean"] - rand["mean"]) / (exp["mean"] - rand["mean"])
     recipe = entry["recipe"]
@@ -51,21 +75,10 @@ def card_markdown(name: str, entry: dict[str, Any], task_refs: dict[str, Any], h
         f"MaMuJoCo v1 **{task_refs['scenario']} {task_refs['agent_conf']}** ({task_refs['num_agents']} agents, local observations "
         f"with `agent_obsk=1`, episode limit {task_refs['episode_limit']}), quality **{entry['quality']}**, size **{entry['size']}**.",
         "",
-        "| field | value |",
-        "|---|---|",
-        f"| behaviour algorithm | {b.get('trainer', '-')} |",
-        f"| behaviour env steps | {b.get('env_steps', '-')} |",
-        f"| behaviour run | {'; '.join(b.get('runs', [])) or '-'} |",
-        f"| recipe | {how} |",
-        f"| transitions | {entry['transitions']:,} |",
-        f"| episodes | {entry['episodes']:,} |",
-        f"| return mean ± std | {r['mean']:.1f} ± {r['std']:.1f} |",
-        f"| return min / max | {r['min']:.1f} / {r['max']:.1f} |",
+        *_table_head(entry, how, digits=1),
         f"| target return (paper's dataset) | {target if target is not None else '-'} |",
         f"| normalised score of the mean | {norm:.1f} |",
-        f"| terminal / truncated episode ends | {entry['terminals']} / {entry['truncations']} |",
-        f"| checksum (SHA-256 of the arrays) | `{entry['checksum']}` |",
-        f"| build time (shared 2-core machine, under load) | {entry['build_seconds']:.0f} s |",
+        *_table_tail(entry),
         "",
         f"![return histogram]({histogram_name})",
         "",
@@ -91,7 +104,7 @@ def card_markdown(name: str, entry: dict[str, Any], task_refs: dict[str, Any], h
 
 def smax_card_markdown(name: str, entry: dict[str, Any], task_refs: dict[str, Any], histogram_name: str) -> str:
     """The card of a SMAX dataset: returns on SMAC's 20-point scale and the win rate (no normalised score)."""
-    r, b, recipe = entry["returns"], entry.get("behaviour", {}), entry["recipe"]
+    recipe = entry["recipe"]
     if recipe["kind"] == "smax-rollout":
         policy = f"`{recipe['policy']}`" if recipe["policy"] else "uniformly random available actions"
         how = f"{recipe['episodes']:,} episodes of {policy}, one per environment copy, seed {recipe['seed']}"
@@ -106,20 +119,10 @@ def smax_card_markdown(name: str, entry: dict[str, Any], task_refs: dict[str, An
         f"JaxMARL SMAX map **{task_refs['scenario']}** ({task_refs['num_agents']} agents against SMAX's heuristic enemy, "
         f"episode limit {task_refs['episode_limit']}, rewards scaled so a won episode returns about 20), quality "
         f"**{entry['quality']}**, size **{entry['size']}**.{standin}", "",
-        "| field | value |", "|---|---|",
-        f"| behaviour algorithm | {b.get('trainer', '-')} |",
-        f"| behaviour env steps | {b.get('env_steps', '-')} |",
-        f"| behaviour run | {'; '.join(b.get('runs', [])) or '-'} |",
-        f"| recipe | {how} |",
-        f"| transitions | {entry['transitions']:,} |",
-        f"| episodes | {entry['episodes']:,} |",
-        f"| return mean ± std | {r['mean']:.2f} ± {r['std']:.2f} |",
-        f"| return min / max | {r['min']:.2f} / {r['max']:.2f} |",
+        *_table_head(entry, how, digits=2),
         f"| win rate | {100 * entry['win_rate']:.1f}% |",
         f"| target return (paper's dataset) | {entry.get('target_return') if entry.get('target_return') is not None else '-'} |",
-        f"| terminal / truncated episode ends | {entry['terminals']} / {entry['truncations']} |",
-        f"| checksum (SHA-256 of the arrays) | `{entry['checksum']}` |",
-        f"| build time (shared 2-core machine, under load) | {entry['build_seconds']:.0f} s |", "",
+        *_table_tail(entry), "",
         f"![return histogram]({histogram_name})", "",
         f"Training curve of the behaviour run, the chosen policies marked: ![training]({entry['task']}_training.png)", "",
         f"Uniformly random available actions return {task_refs['random_return']['mean']:.2f} "
@@ -132,14 +135,22 @@ def smax_card_markdown(name: str, entry: dict[str, Any], task_refs: dict[str, An
     return "\n".join(lines)
 
 
+def histogram_name(name: str) -> str:
+    return f"{name}_returns.png"
+
+
+def card_text(name: str, entry: dict[str, Any], task_refs: dict[str, Any]) -> str:
+    """The card of one registry dataset, MaMuJoCo or SMAX by its task."""
+    markdown = smax_card_markdown if task_refs.get("env") == "smax" else card_markdown
+    return markdown(name, entry, task_refs, histogram_name(name))
+
+
 def write_card(name: str, entry: dict[str, Any], task_refs: dict[str, Any], returns: np.ndarray,
                cards_dir: Path | None = None) -> Path:
     cards_dir = Path(cards_dir) if cards_dir else CARDS_DIR
-    png = f"{name}_returns.png"
-    histogram_png(returns, cards_dir / png, f"{name}: {len(returns)} episodes")
+    histogram_png(returns, cards_dir / histogram_name(name), f"{name}: {len(returns)} episodes")
     path = cards_dir / f"{name}.md"
-    markdown = smax_card_markdown if task_refs.get("env") == "smax" else card_markdown
-    path.write_text(markdown(name, entry, task_refs, png))
+    path.write_text(card_text(name, entry, task_refs))
     return path
 
 
