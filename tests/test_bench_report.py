@@ -340,3 +340,15 @@ def test_omiga_is_tested_against_its_data_and_bc_per_dataset() -> None:
     assert "level with BC (p = 1.000)" in ant
     assert "ant-2x4-expert-lite" not in text
     assert report.omiga_against_data_and_bc(report.prepare(records[-3:])) is None
+
+
+def test_committed_report_is_the_one_the_committed_records_generate(tmp_path: Path,
+                                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    """results/report is never edited by hand: regenerated from results/records (as ``make report`` does, with the
+    speed files by their repository-relative paths), its README and marl_eval.json come out byte for byte."""
+    monkeypatch.chdir(REPO)
+    speed = report_cli.read_speed([f"benchmarks/results/{name}.json" for name in ("train_speed", "algorithm_speed", "eval_speed")])
+    readme = report.write_report(load_records(["results/records"]), tmp_path, speed)
+    committed = REPO / "results" / "report"
+    assert readme.read_text() == (committed / "README.md").read_text(), "results/report is stale: run `make report`"
+    assert (tmp_path / "marl_eval.json").read_bytes() == (committed / "marl_eval.json").read_bytes()
