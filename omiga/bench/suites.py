@@ -90,9 +90,9 @@ class Cell:
         shared by every suite that trains the same thing. The name lists the overrides that change what the
         algorithm would use on this dataset anyway (its default, or the paper's setting for the dataset); the
         digest covers the whole config it trains with, the dataset as given and the protocol's seeds, steps
-        and evaluations (not ``checkpoint_every``: a resume is bit-exact). So the float32 cells of
-        ``precision`` are the OMIGA cells of ``table1-mujoco``'s depth group, trained once, while a changed
-        default makes new folders rather than resuming runs of the old one."""
+        and evaluations (not ``checkpoint_every``: a resume is bit-exact). So a cell that two suites train alike
+        trains once, while a changed default makes new folders rather than resuming runs of the old one (and
+        renames the folders of cells that override it: change a default only between sweeps)."""
         from omiga.train.run import dataset_defaults   # the paper's per-dataset settings, as train() applies them
 
         overrides = dict(self.overrides)
