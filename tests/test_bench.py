@@ -290,3 +290,19 @@ def test_process_pool_workers_are_bound_to_their_own_cpu_slice():
             pool.shutdown()
     assert len(seen) == 2
     assert sorted(seen.values(), key=sorted) == sorted(expected, key=sorted)
+
+
+def test_unreachable_ray_cluster_is_one_line_naming_the_address(tmp_path, monkeypatch):
+    """ray.init's ConnectionError (what Ray raises for an address with no cluster) becomes one line on --address."""
+    ray = pytest.importorskip("ray")
+
+    def refuse(address=None, **_):
+        raise ConnectionError(f"Failed to connect to Ray cluster at {address}\nmore detail")
+
+    monkeypatch.setattr(ray, "init", refuse)
+    suite = load_suite_file(_write_suite(tmp_path, save_hopper_shaped_dataset(tmp_path / "hopper.h5"), ("bc",)))
+    with pytest.raises(OmigaInputError, match=r"^--address: no Ray cluster reachable at '10\.0\.0\.9:6379': "
+                                              r"Failed to connect to Ray cluster at 10\.0\.0\.9:6379$"):
+        run_sweep(suite, "custom", tmp_path / "runs", tmp_path / "records", backend="ray", address="10.0.0.9:6379",
+                  progress=False)
+    assert not (tmp_path / "records").exists() or not any((tmp_path / "records").rglob("*.json"))

@@ -316,7 +316,11 @@ def _ray_submit(address: str | None, cpus_per_run: float) -> tuple[Any, int]:
     except ImportError:
         raise OmigaInputError("--backend", "ray is not installed (pip install 'omiga[ray]')") from None
     if not ray.is_initialized():
-        ray.init(address=address, log_to_driver=False)
+        try:
+            ray.init(address=address, log_to_driver=False)
+        except ConnectionError as error:  # Ray's own message is a traceback's last line; the cause is the address
+            first_line = str(error).strip().splitlines()[0] if str(error).strip() else "connection failed"
+            raise OmigaInputError("--address", f"no Ray cluster reachable at {address!r}: {first_line}") from None
     remote = ray.remote(num_cpus=cpus_per_run, max_retries=0)(train_cell)
     slots = max(1, int(ray.cluster_resources().get("CPU", 1) // cpus_per_run))
     return (lambda *args: remote.remote(*args).future()), slots
