@@ -318,8 +318,9 @@ def _ray_submit(address: str | None, cpus_per_run: float) -> tuple[Any, int]:
     if not ray.is_initialized():
         try:
             ray.init(address=address, log_to_driver=False)
-        except ConnectionError as error:  # Ray's own message is a traceback's last line; the cause is the address
-            first_line = str(error).strip().splitlines()[0] if str(error).strip() else "connection failed"
+        except ConnectionError as error:  # what ray.init raises when no cluster answers at the address
+            message = str(error).strip()
+            first_line = message.splitlines()[0] if message else "connection failed"
             raise OmigaInputError("--address", f"no Ray cluster reachable at {address!r}: {first_line}") from None
     remote = ray.remote(num_cpus=cpus_per_run, max_retries=0)(train_cell)
     slots = max(1, int(ray.cluster_resources().get("CPU", 1) // cpus_per_run))
