@@ -85,6 +85,16 @@ def test_round_robin_order_keeps_each_copy_in_turn():
         rollout("hopper-3x1", policy, 10, seed=0, episode_order="shortest")
 
 
+@pytest.mark.parametrize("order", ["finish", "round-robin"])
+def test_build_progress_counts_up_to_the_budget(order):
+    """The build display's count ends at the recipe's transitions, not past 100%: the last episode runs
+    over the budget, and in round-robin order so do the episodes finished beyond the kept prefix."""
+    counted: list[int] = []
+    data = rollout("hopper-3x1", None, 300, seed=1, num_envs=4, progress=counted.append, episode_order=order)
+    assert data.num_transitions > 300
+    assert sum(counted) == 300 and min(counted) > 0
+
+
 def test_cached_mix_is_rebuilt_when_a_part_changes(tmp_path):
     def rollout_entry(seed):
         return {"task": "hopper-3x1", "quality": "medium", "size": "lite", "checksum": None,

@@ -75,7 +75,7 @@ def rollout(task: str, policy, transitions: int, seed: int, num_envs: int = DEFA
     cur: list[dict[str, list]] = [{k: [] for k in ("state", "obs", "actions", "reward")} for _ in range(E)]
     done_eps: list[dict[str, Any]] = []
     per_copy: list[list[dict[str, Any]]] = [[] for _ in range(E)]  # round-robin: each copy's episodes in order
-    collected = finished = 0
+    collected = finished = reported = 0
 
     def round_robin_prefix() -> list[dict[str, Any]] | None:
         """The round-robin episodes reaching the budget, or None while one of them is still running."""
@@ -106,8 +106,11 @@ def rollout(task: str, policy, transitions: int, seed: int, num_envs: int = DEFA
                                "reward": np.asarray(c["reward"], np.float32), "terminal": bool(res.terminal[e]),
                                "final_state": res.final_state[e].copy(), "final_obs": clean_obs(res.final_obs[e], pad)}
                     cur[e] = {k: [] for k in cur[e]}
-                    if progress is not None:
-                        progress(len(episode["reward"]))
+                    # the progress display counts up to the budget: the last episode and, in round-robin
+                    # order, the episodes beyond the kept prefix run past it
+                    if progress is not None and (counted := min(len(episode["reward"]), transitions - reported)) > 0:
+                        progress(counted)
+                        reported += counted
                     if episode_order == "round-robin":
                         per_copy[e].append(episode)
                         finished += len(episode["reward"])
