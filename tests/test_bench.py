@@ -16,9 +16,10 @@ from pathlib import Path
 import pytest
 from helpers import jax_cache_env, save_hopper_shaped_dataset
 
+from omiga import devices
 from omiga.bench.records import load_records, read_record, record_path
-from omiga.bench.runner import (LOCK_FILE, WALL_FILE, _pinned_pool, _train_seconds, cell_state, core_slices, is_recorded,
-                                run_dir_of, run_sweep, train_cell)
+from omiga.bench.runner import (LOCK_FILE, WALL_FILE, _device, _devices_of, _pinned_pool, _train_seconds, cell_state,
+                                core_slices, is_recorded, run_dir_of, run_sweep, train_cell)
 from omiga.bench.suites import PROTOCOLS, get_suite, load_suite_file, named_suites
 from omiga.errors import OmigaInputError
 
@@ -118,6 +119,13 @@ def test_unknown_suite_and_protocol():
         get_suite("smoke").cells("full")
 
 
+def test_a_run_resumed_elsewhere_names_each_device_once():
+    calls = [{"seconds": None, "commit": "a", "device": "cpu (A)"}, {"seconds": 5.0, "commit": "a", "device": "cpu (B)"},
+             {"seconds": 1.0, "commit": None, "device": None}, {"seconds": 9.0, "commit": "b", "device": "cpu (A)"}]
+    assert _devices_of(calls) == "cpu (A); cpu (B)"
+    assert _devices_of([{"seconds": 3.0, "commit": "a"}]) == _device()   # calls from before the per-call device
+
+
 def test_training_time_is_summed_over_log_rows(tmp_path):
     (tmp_path / "metrics.csv").write_text("step,seed,loss,steps_per_second\n"
                                           "100,0,1.0,50.0\n100,1,1.0,50.0\n300,0,1.0,100.0\n300,1,1.0,100.0\n")
@@ -138,6 +146,8 @@ def test_sweep_killed_midway_resumes_without_losing_or_duplicating_records(tmp_p
     process.send_signal(signal.SIGKILL)
     process.wait()
     assert not any(records.rglob("seed*.json")), "a record was written before its run finished"
+    (killed,) = json.loads((first / WALL_FILE).read_text())   # the killed call still says where it trained
+    assert killed["seconds"] is None and killed["device"] and killed["commit"]
     assert [cell_state(runs, records, "tiny", "custom", c) for c in cells] == ["partly trained", "new"]
 
     second = _bench(tiny_suite, runs, records, "--workers", "2")  # the process pool resumes one, starts the other
@@ -163,8 +173,12 @@ def test_sweep_killed_midway_resumes_without_losing_or_duplicating_records(tmp_p
         resumed = read_record(record_path(records, "tiny", "custom", cells[0].slug, seed))
         fresh = read_record(record_path(tmp_path / "clean-records", "tiny", "custom", cells[0].slug, seed))
         assert resumed["evaluations"] == fresh["evaluations"]
-        # it/s depends on the cores XLA may use: the record names them (this process's affinity)
+        # it/s depends on the machine and the cores XLA may use: the record names them (this process's affinity)
         assert f"{len(os.sched_getaffinity(0))} of {os.cpu_count()} CPU cores" in fresh["device"]
+        assert devices.cpu_model() in fresh["device"] and "bf16 matrix units" in fresh["device"]
+        # the run killed midway and resumed by the worker pool (pinned cores) names its calls' devices, the killed first
+        assert resumed["device"].split("; ")[0] == killed["device"]
+        assert all(devices.cpu_model() in part for part in resumed["device"].split("; "))
 
     again = _bench(tiny_suite, runs, records)
     output, _ = again.communicate(timeout=300)

@@ -236,6 +236,10 @@ def test_precision_verdict_follows_welchs_test() -> None:
     text = report.precision_section(report.prepare(records))
     assert "Welch's t-test" in text and "- hopper-3x1-medium-lite (omiga): differ beyond seed noise" in text
     assert "| 50 / 140 (2.80x) |" in text   # the training speed of both sides, from the records
+    # a ratio of speeds measured on two machines would mostly compare the machines: it is not given
+    elsewhere = [{**r, "device": "cpu (cpu, AMD EPYC, no bf16 matrix units, 1 of 2 CPU cores)"}
+                 if r["overrides"]["compute_dtype"] == "float32" else r for r in records]
+    assert "| 50 / 140 (different devices) |" in report.precision_section(report.prepare(elsewhere))
 
 
 def test_foreign_or_broken_files_stop_with_one_line_naming_them(tmp_path: Path) -> None:

@@ -15,6 +15,9 @@ def test_cpu_flags_are_read_from_cpuinfo(tmp_path):
     assert devices.cpu_flags(cpuinfo) == {"fpu", "sse2", "avx512f", "amx_bf16", "amx_tile"}
     assert devices.cpu_flags(cpuinfo) & devices.BF16_CPU_FLAGS == {"amx_bf16"}
     assert devices.cpu_flags(tmp_path / "missing") == frozenset()
+    cpuinfo.write_text("processor\t: 0\nvendor_id\t: AuthenticAMD\nmodel name\t: AMD EPYC 9B14\nflags\t\t: avx2\n")
+    assert devices.cpu_model(cpuinfo) == "AMD EPYC 9B14"
+    assert devices.cpu_model(tmp_path / "missing")   # platform.processor(), or "unknown CPU"
 
 
 @pytest.mark.parametrize("units, expected", [(True, "bfloat16"), (False, "float32")])

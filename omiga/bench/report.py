@@ -380,9 +380,11 @@ def precision_comparisons(records: list[Record]) -> list[dict[str, Any]]:
         fp32, bf16 = finals(by_dtype["float32"]), finals(by_dtype["bfloat16"])
         t, p, df = welch(bf16, fp32)
         speed = {dtype: _median_speed(runs) for dtype, runs in by_dtype.items()}
+        machines = {dtype: {str(r.get("device")) for r in runs} for dtype, runs in by_dtype.items()}
         comparisons.append({"dataset": dataset, "name": name, "float32": fp32, "bfloat16": bf16,
                             "difference": float(bf16.mean() - fp32.mean()), "t": t, "p": p, "df": df,
-                            "iterations_per_s": speed, "drift": {d: late_drift(runs) for d, runs in by_dtype.items()}})
+                            "iterations_per_s": speed, "same_machine": len(set().union(*machines.values())) == 1,
+                            "drift": {d: late_drift(runs) for d, runs in by_dtype.items()}})
     return comparisons
 
 
@@ -420,10 +422,15 @@ def _median_speed(runs: list[Record]) -> float | None:
     return float(np.median(rates)) if rates else None
 
 
-def _speed_cell(speed: dict[str, float | None]) -> str:
+def _speed_cell(comparison: dict[str, Any]) -> str:
+    """fp32 / bf16 it/s, with the speed-up only where both sides trained on the same machine (a ratio across
+    machines would mostly measure the machines)."""
+    speed = comparison["iterations_per_s"]
     fp32, bf16 = speed.get("float32"), speed.get("bfloat16")
     if not fp32 or not bf16:
         return "-"
+    if not comparison["same_machine"]:
+        return f"{fp32:.0f} / {bf16:.0f} (different devices)"
     return f"{fp32:.0f} / {bf16:.0f} ({bf16 / fp32:.2f}x)"
 
 
@@ -449,7 +456,7 @@ def precision_section(records: list[Record]) -> str | None:
     for c in comparisons:
         rows.append(_row([c["dataset"], c["name"], f"{len(c['float32'])} / {len(c['bfloat16'])}", _pm(c["float32"]),
                           _pm(c["bfloat16"]), f"{c['difference']:+.1f}", f"{c['t']:+.2f}", f"{c['df']:.1f}", f"{c['p']:.3f}",
-                          _speed_cell(c["iterations_per_s"])]))
+                          _speed_cell(c)]))
     verdicts = "\n".join(f"- {c['dataset']} ({c['name']}): {verdict(c)}; {settled_text(c)}" for c in comparisons)
     return ("Test: Welch's t-test on the final return per seed, bfloat16 against float32 (unequal variances, "
             "Welch–Satterthwaite degrees of freedom, two-sided; `scipy.stats.ttest_ind(equal_var=False)`). "

@@ -122,13 +122,26 @@ def _train_seconds(run_dir: Path) -> float:
 
 
 def _device() -> str:
+    """Where this process trains, as far as it/s depends on it: the JAX device, the CPU model and whether it
+    multiplies bf16 natively (float32 it/s differ about 2x between this project's machines, and bfloat16 is
+    emulated, and slower than float32, without matrix units), and the cores XLA may use."""
     import jax
+
+    from omiga.devices import cpu_model, has_bf16_matrix_units
 
     device = jax.devices()[0]
     total = os.cpu_count()
     usable = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else total
+    units = "bf16 matrix units" if has_bf16_matrix_units() else "no bf16 matrix units"
     # XLA's CPU thread pool follows the affinity (see core_slices), so it/s depends on the usable cores
-    return f"{device.platform} ({device.device_kind}, {usable} of {total} CPU cores)"
+    return f"{device.platform} ({device.device_kind}, {cpu_model()}, {units}, {usable} of {total} CPU cores)"
+
+
+def _devices_of(calls: list[dict[str, Any]]) -> str:
+    """The devices a cell trained on, in the order of its calls (a run resumed on another machine names
+    both); a folder whose calls predate the per-call device is taken to have trained here."""
+    found = list(dict.fromkeys(c["device"] for c in calls if c.get("device")))
+    return "; ".join(found) if found else _device()
 
 
 def _dataset_identity(dataset: str, metadata: dict[str, Any]) -> tuple[str, str]:
@@ -160,9 +173,9 @@ def cell_records(suite: str, protocol: str, cell: Cell, run_dir: Path, calls: li
         "dataset_checksum": run["dataset_checksum"], "behaviour_return": run["behaviour_return"],
         "behaviour_win_rate": run.get("behaviour_win_rate"), "seeds_in_batch": list(cell.protocol.seeds),
         "iterations_per_s": round(cell.protocol.steps / train_seconds, 2) if train_seconds else None,
-        "train_seconds": round(train_seconds, 1), "wall_seconds": round(sum(c["seconds"] for c in calls), 1),
+        "train_seconds": round(train_seconds, 1), "wall_seconds": round(sum(c["seconds"] or 0.0 for c in calls), 1),
         # the code of the last call that trained (a shared cell may be recorded by a later one)
-        "commit": next((c["commit"] for c in reversed(calls) if c["commit"]), code_version()), "device": _device(),
+        "commit": next((c["commit"] for c in reversed(calls) if c["commit"]), code_version()), "device": _devices_of(calls),
         "finished": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
 
     def evaluation(entry: dict[str, Any], i: int) -> dict[str, Any]:
@@ -187,13 +200,18 @@ def train_cell(suite: str, protocol: str, cell: Cell, run_dir: str) -> list[dict
     with _exclusive(folder):
         start = time.perf_counter()
         trains = not _finished(folder, p.steps)
+        calls = json.loads((folder / WALL_FILE).read_text()) if (folder / WALL_FILE).exists() else []
         if trains:
+            # written before training, so a call killed midway still says on which machine it trained
+            calls.append({"seconds": None, "commit": code_version(), "device": _device()})
+            write_atomic(folder / WALL_FILE, json.dumps(calls).encode())
             config = TrainConfig(steps=p.steps, seeds=p.seeds, eval_every=p.eval_every, eval_episodes=p.eval_episodes,
                                  checkpoint_every=p.checkpoint_every, log_every=min(1000, p.checkpoint_every),
                                  out_dir=str(folder), progress=False)
             train(cell.dataset, cell.algo, config, resume=(folder / CHECKPOINT_NAME).exists(), **dict(cell.overrides))
-        calls = json.loads((folder / WALL_FILE).read_text()) if (folder / WALL_FILE).exists() else []
-        calls.append({"seconds": round(time.perf_counter() - start, 2), "commit": code_version() if trains else None})
+        else:
+            calls.append({"seconds": None, "commit": None, "device": None})
+        calls[-1]["seconds"] = round(time.perf_counter() - start, 2)
         write_atomic(folder / WALL_FILE, json.dumps(calls).encode())
         return cell_records(suite, protocol, cell, folder, calls)
 
