@@ -12,7 +12,7 @@ from helpers import make_synthetic_dataset, save_hopper_shaped_dataset
 
 from omiga.algos import make_learner
 from omiga.cli.main import main
-from omiga.data.format import save_dataset
+from omiga.data.format import load_dataset, save_dataset
 from omiga.train.fit import CHECKPOINT_NAME, TrainConfig, fit
 from omiga.train.sampler import learner_spec, next_row_index, sample_batch, to_device
 
@@ -135,6 +135,23 @@ def test_cli_train_then_eval_then_resume(tmp_path, capsys):
     code, _, err = _cli(capsys, *args[:4], "200", *args[5:], "--resume")
     assert code == 0, err
     assert json.loads((out / "results.json").read_text())["step"] == 200
+
+
+def test_a_run_folder_names_no_path_of_the_machine_it_trained_on(tmp_path, monkeypatch):
+    """A registry dataset is stored by its name, not where this machine keeps it, and a relative run folder
+    as given: a run folder can move to another machine (a sweep resumed elsewhere, a committed checkpoint)."""
+    from omiga.train import run as run_module
+
+    built = save_hopper_shaped_dataset(tmp_path / "cache" / "hopper-3x1-medium.h5")   # as OMIGA_DATA_DIR holds it
+    monkeypatch.setattr(run_module, "open_dataset", lambda name: (load_dataset(built), built.resolve()))
+    monkeypatch.chdir(tmp_path)
+    run_module.train("hopper-3x1-medium", "omiga", TrainConfig(steps=20, seeds=(0,), log_every=10, out_dir="run",
+                                                               tensorboard=False, progress=False),
+                     evaluate=False, **SMALL)
+    summary = json.loads((tmp_path / "run" / "results.json").read_text())
+    assert summary["run"]["dataset"] == "hopper-3x1-medium" and summary["run"]["train"]["out_dir"] == "run"
+    for name in (CHECKPOINT_NAME, "results.json", "metrics.csv"):
+        assert str(tmp_path).encode() not in (tmp_path / "run" / name).read_bytes(), name
 
 
 @pytest.mark.parametrize("argv, needle", [

@@ -95,7 +95,9 @@ def train(dataset: str | Path | MultiAgentDataset, algo: str = "omiga", config: 
         check_matches_env(data, probe.spec, where)
         probe.close()
         evaluator = Evaluator(make_env, config.obs_mode, config.eval_episodes)
-    run_info = {"dataset": str(path) if path else None, "dataset_checksum": data.checksum(),
+    # the dataset as the caller named it (a registry name, or the path as given), not where it was found on this
+    # machine: run folders and their checkpoints move between machines (a resumed sweep, a Ray node)
+    run_info = {"dataset": None if path is None else str(dataset), "dataset_checksum": data.checksum(),
                 "dataset_metadata": dataclasses.asdict(data.metadata),
                 "behaviour_return": data.return_stats()}
     won = data.metadata.extra.get("episode_won")
