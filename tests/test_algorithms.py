@@ -22,6 +22,7 @@ from helpers import make_synthetic_dataset
 
 from omiga.algos import ALGORITHMS, algorithm_entry, make_learner
 from omiga.train.fit import TrainConfig, fit
+from omiga.train.loop import init_states, seed_keys
 from omiga.train.run import load_policy
 from omiga.train.sampler import learner_spec, sample_batch, to_device
 
@@ -98,11 +99,16 @@ def test_algorithm_contract(name: str, discrete: bool, tmp_path):
     for a, b in zip(_leaves(straight.state), _leaves(resumed.state), strict=True):
         np.testing.assert_array_equal(a, b)
 
-    # Seeds vmapped equal the same seed trained alone (up to float reassociation in batched matmuls,
-    # compared early, before chaotic training amplifies rounding).
+    # Seeds vmapped equal the same seed trained alone, up to float reassociation in batched matmuls (whose
+    # order of summation XLA's kernels choose per CPU), compared early, before chaotic training amplifies
+    # rounding: per leaf, under 1% of how far training moved it from its initial value. A seed that got
+    # another seed's data or keys would differ by about as much as training moved it.
     alone = fit(learner, dataset, _config(tmp_path, "alone", CHUNK, seeds=(3,)))
-    for a, b in zip(_leaves(_seed_slice(half.state, 1)), _leaves(_seed_slice(alone.state, 0)), strict=True):
-        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+    start = init_states(learner, seed_keys((3,))[0])
+    for a, b, initial in zip(_leaves(_seed_slice(half.state, 1)), _leaves(_seed_slice(alone.state, 0)),
+                             _leaves(_seed_slice(start, 0)), strict=True):
+        moved = float(np.max(np.abs(b.astype(np.float64) - initial), initial=0.0))
+        assert float(np.max(np.abs(a.astype(np.float64) - b), initial=0.0)) <= 1e-2 * moved + 1e-7
 
     params = jax.vmap(learner.policy_params)(straight.state)
     _check_actions(name, learner, params, dataset, seeds=2)
