@@ -380,10 +380,10 @@ def precision_comparisons(records: list[Record]) -> list[dict[str, Any]]:
         fp32, bf16 = finals(by_dtype["float32"]), finals(by_dtype["bfloat16"])
         t, p, df = welch(bf16, fp32)
         speed = {dtype: _median_speed(runs) for dtype, runs in by_dtype.items()}
-        machines = {dtype: {str(r.get("device")) for r in runs} for dtype, runs in by_dtype.items()}
+        devices = {dtype: {str(r.get("device")) for r in runs} for dtype, runs in by_dtype.items()}
         comparisons.append({"dataset": dataset, "name": name, "float32": fp32, "bfloat16": bf16,
                             "difference": float(bf16.mean() - fp32.mean()), "t": t, "p": p, "df": df,
-                            "iterations_per_s": speed, "same_machine": len(set().union(*machines.values())) == 1,
+                            "iterations_per_s": speed, "same_device": len(set().union(*devices.values())) == 1,
                             "drift": {d: late_drift(runs) for d, runs in by_dtype.items()}})
     return comparisons
 
@@ -423,13 +423,13 @@ def _median_speed(runs: list[Record]) -> float | None:
 
 
 def _speed_cell(comparison: dict[str, Any]) -> str:
-    """fp32 / bf16 it/s, with the speed-up only where both sides trained on the same machine (a ratio across
+    """fp32 / bf16 it/s, with the speed-up only where both sides trained on the same device (a ratio across
     machines would mostly measure the machines)."""
     speed = comparison["iterations_per_s"]
     fp32, bf16 = speed.get("float32"), speed.get("bfloat16")
     if not fp32 or not bf16:
         return "-"
-    if not comparison["same_machine"]:
+    if not comparison["same_device"]:
         return f"{fp32:.0f} / {bf16:.0f} (different devices)"
     return f"{fp32:.0f} / {bf16:.0f} ({bf16 / fp32:.2f}x)"
 
