@@ -15,27 +15,26 @@ BF16_CPU_FLAGS = frozenset({"amx_bf16", "avx512_bf16"})
 """/proc/cpuinfo flags of x86 bf16 matrix instructions."""
 
 
-def cpu_flags(cpuinfo: Path = Path("/proc/cpuinfo")) -> frozenset[str]:
-    """The CPU feature flags Linux reports (empty where there is no /proc/cpuinfo)."""
+def _cpuinfo_field(name: str, cpuinfo: Path) -> str | None:
+    """The value of the first ``name : value`` line of ``cpuinfo`` (None where absent or unreadable)."""
     try:
         text = cpuinfo.read_text()
     except OSError:
-        return frozenset()
+        return None
     for line in text.splitlines():
-        if line.startswith("flags"):
-            return frozenset(line.split(":", 1)[1].split())
-    return frozenset()
+        if line.startswith(name):
+            return line.split(":", 1)[1].strip()
+    return None
+
+
+def cpu_flags(cpuinfo: Path = Path("/proc/cpuinfo")) -> frozenset[str]:
+    """The CPU feature flags Linux reports (empty where there is no /proc/cpuinfo)."""
+    return frozenset((_cpuinfo_field("flags", cpuinfo) or "").split())
 
 
 def cpu_model(cpuinfo: Path = Path("/proc/cpuinfo")) -> str:
     """The CPU's model name as Linux reports it (``platform.processor()`` elsewhere, or ``unknown CPU``)."""
-    try:
-        for line in cpuinfo.read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
+    return _cpuinfo_field("model name", cpuinfo) or platform.processor() or "unknown CPU"
 
 
 @functools.cache
