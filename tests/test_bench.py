@@ -226,6 +226,21 @@ def test_suites_share_the_run_folder_of_the_same_training():
     assert longer.run_key != cell.run_key
 
 
+def test_an_auto_dtype_cell_has_one_run_folder_on_every_kind_of_machine(monkeypatch):
+    """'auto' resolves per machine, but the folder is named by what was asked: a cell resumed on another kind of
+    machine finds its run (which then keeps its dtype), while an explicit dtype is a folder of its own."""
+    from omiga import devices
+
+    cell = next(c for c in named_suites()["precision"].cells("reduced") if dict(c.overrides)["compute_dtype"] == "float32")
+    auto = dataclasses.replace(cell, overrides=(("compute_dtype", "auto"),))
+    keys = {}
+    for units in (False, True):
+        monkeypatch.setattr(devices, "has_bf16_matrix_units", lambda units=units: units)
+        keys[units] = (auto.run_key, cell.run_key)
+    assert keys[False] == keys[True]
+    assert auto.run_key != cell.run_key
+
+
 def test_a_second_suite_reads_a_shared_cell_back_without_training(tmp_path):
     runs, records = tmp_path / "runs", tmp_path / "records"
     first = load_suite_file(_write_suite(tmp_path, save_hopper_shaped_dataset(tmp_path / "hopper.h5"), ("bc",)))

@@ -109,6 +109,27 @@ def test_fit_refuses_to_overwrite_or_resume_a_different_run(tmp_path):
         fit(learner, dataset, _config(tmp_path, "fresh", 100), resume=True)
 
 
+def test_an_auto_dtype_run_resumes_in_the_dtype_it_started_with(tmp_path, monkeypatch):
+    """'auto' is the machine's dtype when a run starts; resumed on a machine that would resolve it otherwise (an
+    AVX2 run resumed on AMX), it trains on in its own dtype, while asking for another dtype names the field."""
+    from omiga import devices
+    from omiga.errors import OmigaInputError
+    from omiga.train import train
+    from omiga.train.checkpoint import read_checkpoint
+
+    dataset = make_synthetic_dataset(num_agents=2, episodes=4, seed=4)
+    monkeypatch.setattr(devices, "has_bf16_matrix_units", lambda: False)
+    train(dataset, "omiga", _config(tmp_path, "run", 100), evaluate=False, compute_dtype="auto", **SMALL)
+    monkeypatch.setattr(devices, "has_bf16_matrix_units", lambda: True)
+    result = train(dataset, "omiga", _config(tmp_path, "run", 200), evaluate=False, resume=True,
+                   compute_dtype="auto", **SMALL)
+    assert result.step == 200
+    assert read_checkpoint(tmp_path / "run" / CHECKPOINT_NAME)["run"]["algo_config"]["compute_dtype"] == "float32"
+    with pytest.raises(OmigaInputError, match="algo_config.compute_dtype is 'float32' there, 'bfloat16' now"):
+        train(dataset, "omiga", _config(tmp_path, "run", 300), evaluate=False, resume=True,
+              compute_dtype="bfloat16", **SMALL)
+
+
 def _cli(capsys, *argv: str) -> tuple[int, str, str]:
     code = main(list(argv))
     out, err = capsys.readouterr()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
@@ -52,6 +53,16 @@ def make_config(name: str, **overrides: Any) -> Any:
     return config_replace(entry.config(**dict(entry.defaults)), **overrides)
 
 
+def requested_compute_dtype(name: str, overrides: dict[str, Any]) -> str | None:
+    """The ``compute_dtype`` that ``overrides`` ask algorithm ``name`` for, before 'auto' becomes this machine's
+    dtype (None where the config has no such field): what a run asks for, the same on every machine."""
+    entry = algorithm_entry(name)
+    field = {f.name: f for f in dataclasses.fields(entry.config)}.get("compute_dtype")
+    if field is None:
+        return None
+    return overrides.get("compute_dtype", dict(entry.defaults).get("compute_dtype", field.default))
+
+
 def make_learner(name: str, spec: LearnerSpec, **overrides: Any) -> Learner:
     """Build algorithm ``name`` for ``spec``; ``overrides`` replace config fields by name."""
     learner = algorithm_entry(name).learner(spec, make_config(name, **overrides))
@@ -59,4 +70,5 @@ def make_learner(name: str, spec: LearnerSpec, **overrides: Any) -> Learner:
     return learner
 
 
-__all__ = ["ALGORITHMS", "Batch", "Learner", "LearnerSpec", "make_config", "make_learner", "algorithm_entry"]
+__all__ = ["ALGORITHMS", "Batch", "Learner", "LearnerSpec", "make_config", "make_learner", "algorithm_entry",
+           "requested_compute_dtype"]

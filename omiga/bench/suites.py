@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from omiga.algos import ALGORITHMS, ALIASES, algorithm_entry, make_config
+from omiga.algos import ALGORITHMS, ALIASES, algorithm_entry, make_config, requested_compute_dtype
 from omiga.config import NonNegativeInt, PositiveInt, Seeds, config_class
 from omiga.errors import OmigaInputError
 
@@ -89,8 +89,9 @@ class Cell:
         """The cell's run folder below ``--runs``, ``<dataset>/<algo>[+key=value...]/<steps>x<seeds>-<digest>``,
         shared by every suite that trains the same thing. The name lists the overrides that change what the
         algorithm would use on this dataset anyway (its default, or the paper's setting for the dataset); the
-        digest covers the whole config it trains with, the dataset as given and the protocol's seeds, steps
-        and evaluations (not ``checkpoint_every``: a resume is bit-exact). So a cell that two suites train alike
+        digest covers the whole config it trains with (its compute_dtype as asked: an 'auto' cell keeps one folder
+        on every kind of machine and resumes in the dtype it started with), the dataset as given and the protocol's
+        seeds, steps and evaluations (not ``checkpoint_every``: a resume is bit-exact). So a cell that two suites train alike
         trains once, while a changed default makes new folders rather than resuming runs of the old one (and
         renames the folders of cells that override it: change a default only between sweeps)."""
         from omiga.train.run import dataset_defaults   # the paper's per-dataset settings, as train() applies them
@@ -99,6 +100,9 @@ class Cell:
         given, default = make_config(self.algo, **overrides), make_config(self.algo)   # validated values
         used = {**dataclasses.asdict(given), **dataset_defaults(self.dataset, self.algo, overrides)}
         usual = {**dataclasses.asdict(default), **dataset_defaults(self.dataset, self.algo)}
+        if "compute_dtype" in used:   # as asked, not as resolved here: 'auto' names one folder on every machine
+            used["compute_dtype"] = requested_compute_dtype(self.algo, overrides)
+            usual["compute_dtype"] = requested_compute_dtype(self.algo, {})
         name = algo_slug(self.algo) + "".join(f"+{k}={list(used[k]) if isinstance(used[k], tuple) else used[k]}"
                                               for k in overrides if used[k] != usual[k])
         p = self.protocol

@@ -105,7 +105,10 @@ def resolve_obs_mode(config: TrainConfig, metadata: DatasetMetadata) -> TrainCon
 def _check_resumable(saved: dict[str, Any], run: dict[str, Any], where: Path) -> None:
     for key in ("algo", "algo_config", "learner_spec", "dataset_checksum"):
         if saved.get(key) != run.get(key):
-            raise OmigaInputError(where, f"cannot resume: '{key}' differs from the checkpoint's run")
+            old, new = saved.get(key), run.get(key)
+            fields = [f for f in old if old[f] != new.get(f)] if isinstance(old, dict) and isinstance(new, dict) else []
+            detail = "".join(f"; {key}.{f} is {old[f]!r} there, {new.get(f)!r} now" for f in fields[:2])
+            raise OmigaInputError(where, f"cannot resume: '{key}' differs from the checkpoint's run{detail}")
     for key in ("batch_size", "seeds", "obs_mode"):
         if saved["train"][key] != run["train"][key]:
             raise OmigaInputError(where, f"cannot resume: train setting '{key}' differs from the checkpoint's run")
