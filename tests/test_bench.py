@@ -17,7 +17,7 @@ import pytest
 from helpers import jax_cache_env, save_hopper_shaped_dataset
 
 from omiga import devices
-from omiga.bench.records import load_records, read_record, record_path
+from omiga.bench.records import REQUIRED, load_records, read_record, record_path
 from omiga.bench.runner import (LOCK_FILE, WALL_FILE, _device, _devices_of, _pinned_pool, _train_seconds, cell_state,
                                 core_slices, is_recorded, run_dir_of, run_sweep, train_cell)
 from omiga.bench.suites import PROTOCOLS, get_suite, load_suite_file, named_suites
@@ -77,10 +77,15 @@ def test_named_suites_build_every_protocol():
 
 
 def test_the_papers_per_dataset_settings_apply_unless_given():
-    """alpha 2 on 6h_vs_8z-poor (its lite variant too, not the mixes), learning rates 1e-4 on 2c_vs_64zg, only for
-    algorithms with those options, and never over an option the user set."""
+    """alpha 1 on HalfCheetah-medium and 2 on 6h_vs_8z-poor (their lite variants too, not the mixes), learning rates
+    1e-4 on 2c_vs_64zg, only for algorithms with those options, and never over an option the user set."""
     from omiga.train.run import dataset_defaults
 
+    assert dataset_defaults("halfcheetah-6x1-medium", "omiga") == {"alpha": 1.0}
+    assert dataset_defaults("halfcheetah-6x1-medium-lite", "omiga-local-w") == {"alpha": 1.0}
+    assert dataset_defaults("halfcheetah-6x1-medium-replay", "omiga") == {}
+    assert dataset_defaults("halfcheetah-6x1-medium-expert-lite", "omiga") == {}
+    assert dataset_defaults("runs/halfcheetah-6x1-medium.h5", "omiga") == {}   # a file is not a registry name
     assert dataset_defaults("smax-6h_vs_8z-poor-lite", "omiga") == {"alpha": 2.0}
     assert dataset_defaults("smax-6h_vs_8z-poor", "omiga", given={"alpha"}) == {}
     assert dataset_defaults("smax-6h_vs_8z-medium-poor", "omiga") == {}
@@ -207,8 +212,9 @@ def test_a_record_of_another_step_count_is_not_done(tmp_path, tiny_suite):
 
 
 def test_suites_share_the_run_folder_of_the_same_training():
-    """alpha 10 (the default) on HalfCheetah is ablation-w's OMIGA; precision's compute dtypes, and a real change
-    of setting or protocol, are folders of their own."""
+    """alpha 10 (the default) on HalfCheetah-medium-replay is ablation-w's OMIGA (not on HalfCheetah-medium, where
+    the paper's alpha is 1); precision's compute dtypes, and a real change of setting or protocol, are folders of
+    their own."""
     suites = named_suites()
     precision = suites["precision"].cells("reduced")
     fp32 = {c.run_key for c in precision if dict(c.overrides)["compute_dtype"] == "float32"}
@@ -216,8 +222,10 @@ def test_suites_share_the_run_folder_of_the_same_training():
     assert len(fp32) == 6 and len(bf16) == 6 and not fp32 & bf16
     ablation = {c.run_key for c in suites["ablation-w"].cells("reduced") if c.algo == "omiga"}
     alpha = {dict(c.overrides)["alpha"]: c.run_key for c in suites["alpha"].cells("reduced")
-             if c.dataset == "halfcheetah-6x1-medium-lite"}
+             if c.dataset == "halfcheetah-6x1-medium-replay-lite"}
     assert alpha[10.0] in ablation and all(alpha[a] not in ablation for a in (0.5, 2.0, 50.0))
+    alpha_medium = {c.run_key for c in suites["alpha"].cells("reduced") if c.dataset == "halfcheetah-6x1-medium-lite"}
+    assert not alpha_medium & ablation
     # the paper's alpha 2 on 6h_vs_8z-poor is what omiga uses there anyway: the same folder as no override
     cell = next(c for c in suites["table1-smac"].cells("reduced") if c.algo == "omiga" and c.dataset == "smax-6h_vs_8z-poor-lite")
     assert dataclasses.replace(cell, overrides=(("alpha", 2),)).run_key == dataclasses.replace(cell, overrides=()).run_key
@@ -229,8 +237,6 @@ def test_suites_share_the_run_folder_of_the_same_training():
 def test_an_auto_dtype_cell_has_one_run_folder_on_every_kind_of_machine(monkeypatch):
     """'auto' resolves per machine, but the folder is named by what was asked: a cell resumed on another kind of
     machine finds its run (which then keeps its dtype), while an explicit dtype is a folder of its own."""
-    from omiga import devices
-
     cell = next(c for c in named_suites()["precision"].cells("reduced") if dict(c.overrides)["compute_dtype"] == "float32")
     auto = dataclasses.replace(cell, overrides=(("compute_dtype", "auto"),))
     keys = {}
@@ -335,3 +341,21 @@ def test_unreachable_ray_cluster_is_one_line_naming_the_address(tmp_path, monkey
         run_sweep(suite, "custom", tmp_path / "runs", tmp_path / "records", backend="ray", address="10.0.0.9:6379",
                   progress=False)
     assert not (tmp_path / "records").exists() or not any((tmp_path / "records").rglob("*.json"))
+
+
+def test_a_record_trained_with_another_config_is_stale_and_trains_again(tmp_path):
+    """A record from before a paper setting applied (alpha 10 on HalfCheetah-medium, now 1) is not done: the dry
+    run names the difference and the sweep trains the cell again; an 'auto' dtype accepts either dtype."""
+    from omiga.bench.suites import Cell, Protocol
+
+    cell = Cell("omiga", "halfcheetah-6x1-medium-lite", (("compute_dtype", "auto"),),
+                Protocol(steps=100, seeds=(0,), eval_every=0, checkpoint_every=100))
+    config = json.loads(json.dumps({**cell.trained_config(), "compute_dtype": "bfloat16"}))
+    path = record_path(tmp_path, "stale", "custom", cell.slug, 0)
+    path.parent.mkdir(parents=True)
+    record = {**{k: None for k in REQUIRED}, "schema": "omiga.run/1", "final": {"step": 100}}
+    path.write_text(json.dumps({**record, "algo_config": config}))
+    assert is_recorded(tmp_path, "stale", "custom", cell)
+    path.write_text(json.dumps({**record, "algo_config": {**config, "alpha": 10.0}}))
+    assert not is_recorded(tmp_path, "stale", "custom", cell)
+    assert "stale: recorded with alpha 10.0 (now 1.0): trains again" in cell_state(tmp_path / "runs", tmp_path, "stale", "custom", cell)

@@ -356,3 +356,31 @@ def test_committed_report_is_the_one_the_committed_records_generate(tmp_path: Pa
     committed = REPO / "results" / "report"
     assert readme.read_text() == (committed / "README.md").read_text(), "results/report is stale: run `make report`"
     assert (tmp_path / "marl_eval.json").read_bytes() == (committed / "marl_eval.json").read_bytes()
+
+
+def test_the_protocol_names_the_matmul_dtype_each_column_used():
+    """'auto' resolves per machine, so a column's label does not say its dtype: the protocol line does, per
+    column where the runs differ."""
+    def run(algo: str, seed: int, dtype: str) -> dict[str, Any]:
+        return {**make_record("table1-mujoco", "hopper-3x1-medium-lite", algo, seed), "algo_config": {"compute_dtype": dtype}}
+
+    uniform = report.prepare([run("omiga", s, "float32") for s in SEEDS])
+    assert report.protocol_text(uniform).endswith("Matmuls in float32 in every run.")
+    mixed = report.prepare([run("omiga", 0, "float32"), run("omiga", 1, "bfloat16"), run("omiga", 2, "bfloat16"),
+                            run("bc", 0, "float32")])
+    text = report.protocol_text(mixed)
+    assert "- omiga: bfloat16 (2), float32 (1)" in text and "- bc: float32 (1)" in text
+
+
+def test_the_report_says_which_cells_trained_with_the_papers_setting_for_their_dataset():
+    """alpha 2 on 6h_vs_8z-poor applies by itself: a cell that used it says so, one recorded before it applied
+    is named as not using it."""
+    def run(dataset: str, seed: int, alpha: float) -> dict[str, Any]:
+        return {**make_record("table1-smac", dataset, "omiga", seed), "algo_config": {"alpha": alpha}}
+
+    applied = report.prepare([run("smax-6h_vs_8z-poor-lite", s, 2.0) for s in SEEDS] +
+                             [run("smax-6h_vs_8z-good-lite", s, 10.0) for s in SEEDS])
+    assert report.paper_settings_text(applied).endswith("\n\n- smax-6h_vs_8z-poor-lite, omiga: alpha=2.0")
+    stale = report.prepare([run("smax-6h_vs_8z-poor-lite", s, 10.0) for s in SEEDS])
+    assert "omiga: alpha=10.0, not the paper's 2.0 (recorded before that setting applied)" in report.paper_settings_text(stale)
+    assert report.paper_settings_text(report.prepare([run("smax-6h_vs_8z-good-lite", 0, 10.0)])) == ""

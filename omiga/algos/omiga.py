@@ -42,7 +42,8 @@ class OmigaConfig(MixedTDConfig):
     """OMIGA hyperparameters (defaults: the paper's multi-agent MuJoCo settings)."""
 
     alpha: PositiveFloat = 10.0
-    """Regularisation temperature; the paper uses 10 (1 on HalfCheetah-medium)."""
+    """Regularisation temperature; the paper uses 10, and 1 on HalfCheetah-medium (which applies by itself there:
+    ``PAPER_SETTINGS`` in :mod:`omiga.datasets.registry`)."""
     v_lr: UnitInterval = 5e-4
     """Adam learning rate of V_i."""
     policy_lr: UnitInterval = 5e-4

@@ -21,7 +21,7 @@ Seed statistics are over a cell's seeds: mean and sample standard deviation (ddo
 from __future__ import annotations
 
 import json
-from collections import defaultdict
+from collections import Counter, defaultdict
 from collections.abc import Callable, Iterable
 from functools import cache
 from pathlib import Path
@@ -237,7 +237,8 @@ def results_table(records: list[Record]) -> str:
 
 
 def protocol_text(records: list[Record]) -> str:
-    """The protocol the records were trained under: final step, seeds per cell, evaluation episodes, protocol."""
+    """The protocol the records were trained under: final step, seeds per cell, evaluation episodes, protocol,
+    and the matmul dtype of the runs."""
     setups: dict[tuple[int, int, str], set[str]] = defaultdict(set)
     for (dataset, _), runs in group(records, "dataset", "column").items():
         episodes = str((runs[0].get("train_config") or {}).get("eval_episodes", "unrecorded"))
@@ -246,11 +247,29 @@ def protocol_text(records: list[Record]) -> str:
     lines = {key: f"{key[0]:,} gradient steps (step of the final evaluation), {key[1]} seed{'s' if key[1] > 1 else ''} "
                   f"per cell, {key[2]} evaluation episodes per seed" for key in sorted(setups)}
     protocol = ", ".join(sorted({r["protocol"] for r in records}))
+    dtypes = dtype_text(records)
     if len(lines) == 1:
-        return f"Protocol `{protocol}`: {next(iter(lines.values()))}."
+        return f"Protocol `{protocol}`: {next(iter(lines.values()))}." + (f" {dtypes}" if dtypes else "")
     order = dataset_order(records)
     return f"Protocol `{protocol}`, which differs between cells:\n\n" + "\n".join(
-        f"- {line}: {', '.join(sorted(setups[key], key=order.index))}" for key, line in lines.items())
+        f"- {line}: {', '.join(sorted(setups[key], key=order.index))}" for key, line in lines.items()) + \
+        (f"\n\n{dtypes}" if dtypes else "")
+
+
+def dtype_text(records: list[Record]) -> str:
+    """The matmul dtype each column's runs trained with (their config's compute_dtype as resolved), or '' where
+    no record states one: a column's label names it only where the suite sets it, while 'auto' is bfloat16 on
+    some machines and float32 on others."""
+    used: dict[str, Counter[str]] = defaultdict(Counter)
+    for r in records:
+        dtype = (r.get("algo_config") or {}).get("compute_dtype")
+        if dtype is not None:
+            used[r["column"]][dtype] += 1
+    kinds = {dtype for counts in used.values() for dtype in counts}
+    if len(kinds) <= 1:
+        return f"Matmuls in {kinds.pop()} in every run." if kinds else ""
+    return "Matmul dtype per column (runs):\n\n" + "\n".join(
+        f"- {column}: " + ", ".join(f"{dtype} ({n})" for dtype, n in sorted(counts.items())) for column, counts in used.items())
 
 
 def settings_text(records: list[Record]) -> str:
@@ -260,6 +279,26 @@ def settings_text(records: list[Record]) -> str:
     lines = [f"- {dataset}, {column}: " + ", ".join(f"{k}={v}" for k, v in settings.items())
              for (dataset, column), settings in sorted(found.items(), key=lambda kv: order.index(kv[0][0]))]
     return "Per-dataset settings of the suite (in these cells, not in the column label):\n\n" + "\n".join(lines) if lines else ""
+
+
+def paper_settings_text(records: list[Record]) -> str:
+    """Where the paper sets an option for a dataset (``PAPER_SETTINGS``, applied unless a suite overrides it):
+    which cells trained with it and which did not (records from before the setting applied; the sweep trains
+    them again), one line per dataset and column, or ''."""
+    from omiga.datasets.registry import paper_settings
+
+    found: dict[tuple[str, str], list[str]] = {}
+    for (dataset, column), runs in group(records, "dataset", "column").items():
+        config = runs[0].get("algo_config") or {}
+        paper = {k: v for k, v in paper_settings(str(dataset), set(config)).items() if k not in runs[0]["overrides"]}
+        if paper:
+            found[dataset, column] = [f"{k}={v}" if config[k] == v else
+                                      f"{k}={config[k]}, not the paper's {v} (recorded before that setting applied)"
+                                      for k, v in paper.items()]
+    order = dataset_order(records)
+    lines = [f"- {dataset}, {column}: " + ", ".join(parts)
+             for (dataset, column), parts in sorted(found.items(), key=lambda kv: order.index(kv[0][0]))]
+    return "The paper's per-dataset settings (`PAPER_SETTINGS`, docs/bench.md):\n\n" + "\n".join(lines) if lines else ""
 
 
 def published_table(records: list[Record]) -> str | None:
@@ -610,7 +649,7 @@ def table_section(suite: str, protocol: str, records: list[Record], out_dir: Pat
     """One table's section of the README; writes its figures under ``out_dir/<suite>-<protocol>/``."""
     folder = f"{suite}-{protocol}".replace("/", "_")
     parts = [f"## {suite} ({protocol} protocol)", protocol_text(records), results_table(records)]
-    parts += [t for t in (settings_text(records), published_table(records)) if t]
+    parts += [t for t in (settings_text(records), paper_settings_text(records), published_table(records)) if t]
     lines, metric = alpha_lines(records)
     if lines:
         figures.save_figure(figures.alpha_figure(f"{folder}: final {metric} against alpha", lines, metric),

@@ -67,30 +67,42 @@ def run_dir_of(runs_dir: str | Path, cell: Cell) -> Path:
 
 
 def is_recorded(records_dir: str | Path, suite: str, protocol: str, cell: Cell) -> bool:
-    """Whether every seed of ``cell`` has a record of the protocol's final step."""
+    """Whether every seed of ``cell`` has a record of the protocol's final step, trained with the config the cell
+    trains now (a stale record, e.g. from before a paper setting applied, is trained again and replaced)."""
+    return _recorded_state(records_dir, suite, protocol, cell) == "done"
+
+
+def _recorded_state(records_dir: str | Path, suite: str, protocol: str, cell: Cell) -> str:
+    """"done", "missing" (a seed has no complete record) or "stale: <the config differences>"."""
+    differences: set[str] = set()
     for seed in cell.protocol.seeds:
         path = record_path(records_dir, suite, protocol, cell.slug, seed)
         if not path.exists():
-            return False
+            return "missing"
         try:
-            if read_record(path)["final"]["step"] != cell.protocol.steps:
-                return False
+            record = read_record(path)
         except OmigaInputError:
-            return False
-    return True
+            return "missing"
+        if record["final"]["step"] != cell.protocol.steps:
+            return "missing"
+        differences.update(cell.config_differences(record.get("algo_config") or {}))
+    return f"stale: recorded with {', '.join(sorted(differences))}" if differences else "done"
 
 
 def cell_state(runs_dir: str | Path, records_dir: str | Path, suite: str, protocol: str, cell: Cell) -> str:
     """What a sweep would do with ``cell``, in words: "done", "trained, to be recorded" (e.g. by another
-    suite that shares its run folder), "partly trained" (it resumes) or "new"."""
-    if is_recorded(records_dir, suite, protocol, cell):
+    suite that shares its run folder), "partly trained" (it resumes) or "new", the last two with the stale
+    records they will replace."""
+    recorded = _recorded_state(records_dir, suite, protocol, cell)
+    if recorded == "done":
         return "done"
+    stale = f" ({recorded}: trains again)" if recorded.startswith("stale") else ""
     folder = run_dir_of(runs_dir, cell)
     if _finished(folder, cell.protocol.steps):
-        return "trained, to be recorded"
+        return "trained, to be recorded" + stale
     from omiga.train.fit import CHECKPOINT_NAME
 
-    return "partly trained" if (folder / CHECKPOINT_NAME).exists() else "new"
+    return ("partly trained" if (folder / CHECKPOINT_NAME).exists() else "new") + stale
 
 
 def _finished(run_dir: Path, steps: int) -> bool:

@@ -84,6 +84,26 @@ class Cell:
         name = algo_slug(self.algo) + "".join(f"+{k}={v}" for k, v in self.overrides)
         return f"{dataset_slug(self.dataset)}/{name}".replace(" ", "")
 
+    def trained_config(self) -> dict[str, Any]:
+        """The config the cell trains with, as a dict: the algorithm's registered defaults, the paper's settings for
+        the dataset (as train() applies them) and the cell's overrides, validated; its compute_dtype as asked
+        ('auto' stays 'auto', the same on every machine)."""
+        from omiga.train.run import dataset_defaults   # the paper's per-dataset settings, as train() applies them
+
+        overrides = dict(self.overrides)
+        used = {**dataclasses.asdict(make_config(self.algo, **overrides)), **dataset_defaults(self.dataset, self.algo, overrides)}
+        if "compute_dtype" in used:
+            used["compute_dtype"] = requested_compute_dtype(self.algo, overrides)
+        return used
+
+    def config_differences(self, recorded: dict[str, Any]) -> list[str]:
+        """Where a run's recorded ``algo_config`` is not what the cell trains now, e.g. ``alpha 10.0 (now 1.0)``
+        for a paper setting that came later; fields the record lacks (added since, at their old behaviour) and an
+        'auto' compute dtype (either dtype is one) do not count."""
+        now = json.loads(json.dumps(self.trained_config()))
+        return [f"{k} {recorded[k]} (now {now[k]})" for k in now
+                if k in recorded and recorded[k] != now[k] and not (k == "compute_dtype" and now[k] == "auto")]
+
     @property
     def run_key(self) -> str:
         """The cell's run folder below ``--runs``, ``<dataset>/<algo>[+key=value...]/<steps>x<seeds>-<digest>``,
@@ -94,15 +114,8 @@ class Cell:
         seeds, steps and evaluations (not ``checkpoint_every``: a resume is bit-exact). So a cell that two suites train alike
         trains once, while a changed default makes new folders rather than resuming runs of the old one (and
         renames the folders of cells that override it: change a default only between sweeps)."""
-        from omiga.train.run import dataset_defaults   # the paper's per-dataset settings, as train() applies them
-
         overrides = dict(self.overrides)
-        given, default = make_config(self.algo, **overrides), make_config(self.algo)   # validated values
-        used = {**dataclasses.asdict(given), **dataset_defaults(self.dataset, self.algo, overrides)}
-        usual = {**dataclasses.asdict(default), **dataset_defaults(self.dataset, self.algo)}
-        if "compute_dtype" in used:   # as asked, not as resolved here: 'auto' names one folder on every machine
-            used["compute_dtype"] = requested_compute_dtype(self.algo, overrides)
-            usual["compute_dtype"] = requested_compute_dtype(self.algo, {})
+        used, usual = self.trained_config(), dataclasses.replace(self, overrides=()).trained_config()
         name = algo_slug(self.algo) + "".join(f"+{k}={list(used[k]) if isinstance(used[k], tuple) else used[k]}"
                                               for k in overrides if used[k] != usual[k])
         p = self.protocol

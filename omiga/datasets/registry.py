@@ -71,12 +71,15 @@ def _task_of(task: str) -> str:
 
 
 # --------------------------------------------------------------------------- the paper's settings
-# The paper's exceptions to its defaults, per dataset (its appendix; issue 8): on SMAC alpha 2 instead of 10 on
-# 6h_vs_8z-poor, and learning rate 1e-4 instead of 5e-4 on 2c_vs_64zg (here: its stand-in). Matched on the
-# dataset's name, so the lite and mixed variants of a dataset get its settings too.
-PAPER_SETTINGS: tuple[tuple[str, dict[str, Any]], ...] = (
-    ("smax-6h_vs_8z-poor", {"alpha": 2.0}),
-    ("smax-2c_vs_64zg", {"q_lr": 1e-4, "v_lr": 1e-4, "policy_lr": 1e-4}),
+# The paper's exceptions to its defaults, per task and quality (None: every quality), from its appendix as issues 2
+# and 8 quote it: on multi-agent MuJoCo alpha 1 instead of 10 on HalfCheetah-medium; on SMAC alpha 2 instead of 10
+# on 6h_vs_8z-poor, and learning rate 1e-4 instead of 5e-4 on 2c_vs_64zg (here: its stand-in). Matched on the task
+# and quality of a registry name (<task>-<quality>[-lite]), so a lite variant gets its dataset's settings, while
+# the mixes (medium-replay, medium-expert, good-poor...) are qualities of their own.
+PAPER_SETTINGS: tuple[tuple[str, str | None, dict[str, Any]], ...] = (
+    ("halfcheetah-6x1", "medium", {"alpha": 1.0}),
+    ("smax-6h_vs_8z", "poor", {"alpha": 2.0}),
+    ("smax-2c_vs_64zg-standin", None, {"q_lr": 1e-4, "v_lr": 1e-4, "policy_lr": 1e-4}),
 )
 
 
@@ -84,9 +87,10 @@ def paper_settings(dataset: str, fields: set[str] | None = None) -> dict[str, An
     """The paper's per-dataset settings for a registry dataset name (empty for any other name), limited to
     ``fields`` (an algorithm config's field names) when given."""
     settings: dict[str, Any] = {}
-    for prefix, values in PAPER_SETTINGS:
-        if str(dataset) == prefix or str(dataset).startswith(prefix + "-"):
-            settings.update(values)
+    for task, quality, values in PAPER_SETTINGS:
+        if str(dataset).startswith(task + "-"):   # a registry name is <task>-<quality>[-lite]
+            if quality is None or str(dataset)[len(task) + 1:].removesuffix("-lite") == quality:
+                settings.update(values)
     return {k: v for k, v in settings.items() if fields is None or k in fields}
 
 
