@@ -113,3 +113,13 @@ def test_cached_mix_is_rebuilt_when_a_part_changes(tmp_path):
     path = reg.build_dataset("hopper-3x1-expert", registry=registry, out_dir=tmp_path, force=True, quiet=True)
     registry["datasets"]["hopper-3x1-expert"]["checksum"] = load_dataset(path).checksum()
     assert load_dataset(reg.build_dataset(mix, registry=registry, out_dir=tmp_path, quiet=True)).checksum() != first
+
+
+def test_replay_build_progress_ends_at_its_own_total():
+    """A replay recipe's parts are rounded fractions of the budget (103 x 0.5 -> 52 + 52): the display's total is
+    what its rollouts count, so it ends at 100%, not at 104 of 103."""
+    recipe = {"kind": "replay", "transitions": 103, "seed": 3, "episode_order": "round-robin", "policies": [
+        {"policy": "hopper-3x1/replay/step_000000000.policy.msgpack", "fraction": 0.5}, {"policy": POLICY, "fraction": 0.5}]}
+    counted: list[int] = []
+    run_recipe("hopper-3x1", recipe, reg.CHECKPOINT_ROOT, "medium-replay", "test", load_dataset, progress=counted.append)
+    assert sum(counted) == reg._recipe_transitions(recipe) == 104

@@ -284,6 +284,13 @@ def leading_fraction(dataset: MultiAgentDataset, fraction: float) -> MultiAgentD
     return MultiAgentDataset(metadata=metadata, **arrays)
 
 
+def replay_part_sizes(recipe: dict[str, Any]) -> list[int]:
+    """A replay recipe's transitions per policy: its fractions of the budget, rounded (their sum may miss the
+    budget by a transition or two)."""
+    total = int(recipe["transitions"])
+    return [int(round(float(item["fraction"]) * total)) for item in recipe["policies"]]
+
+
 def run_recipe(task: str, recipe: dict[str, Any], policy_root: Path, quality: str, source: str,
                load_part: Callable[[str], MultiAgentDataset], progress: Callable[[int], None] | None = None
                ) -> MultiAgentDataset:
@@ -304,14 +311,10 @@ def run_recipe(task: str, recipe: dict[str, Any], policy_root: Path, quality: st
         return rollout(task, policy, int(recipe["transitions"]), int(recipe["seed"]), quality=quality, source=source,
                        extra=extra, progress=progress, episode_order=order)
     if kind == "replay":
-        total, seed = int(recipe["transitions"]), int(recipe["seed"])
-        parts = []
-        for j, item in enumerate(recipe["policies"]):
-            n = int(round(float(item["fraction"]) * total))
-            if n <= 0:
-                continue
-            parts.append(rollout(task, load_policy(policy_root / item["policy"]), n, seed + 1000 * j,
-                                 quality=quality, source=source, progress=progress, episode_order=order))
+        seed = int(recipe["seed"])
+        parts = [rollout(task, load_policy(policy_root / item["policy"]), n, seed + 1000 * j, quality=quality,
+                         source=source, progress=progress, episode_order=order)
+                 for j, (item, n) in enumerate(zip(recipe["policies"], replay_part_sizes(recipe))) if n > 0]
         meta = parts[0].metadata
         meta.extra = extra
         return concatenate(parts, meta)

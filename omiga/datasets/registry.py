@@ -229,8 +229,12 @@ def build_dataset(name: str, force: bool = False, verify: bool = True, quiet: bo
 
 def _recipe_transitions(recipe: dict[str, Any]) -> int:
     """How far the build's progress display counts (SMAX rollouts count episodes)."""
-    if recipe["kind"] in ("rollout", "replay"):
+    if recipe["kind"] == "rollout":
         return int(recipe["transitions"])
+    if recipe["kind"] == "replay":   # what its parts' rollouts count, rounding included
+        from omiga.datasets.recipes import replay_part_sizes
+
+        return sum(n for n in replay_part_sizes(recipe) if n > 0)
     if recipe["kind"] == "smax-rollout":
         return int(recipe["episodes"])
     return 0
