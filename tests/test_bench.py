@@ -97,7 +97,7 @@ def test_the_papers_per_dataset_settings_apply_unless_given():
 @pytest.mark.parametrize("body, needle", [
     ("name: x\ngroups:\n  - algos: [nope]\n    datasets: [hopper-3x1-medium-lite]\n", "unknown algorithm 'nope'"),
     ("name: x\ngroups:\n  - algos: [omiga]\n    datasets: [hopper-3x1-medium-lite]\n    protocol: {steps: 0}\n",
-     "protocol: --steps: must be an integer >= 1"),
+     "protocol.steps: must be an integer >= 1"),
     ("name: x\ngroups:\n  - algos: [omiga]\n    datasets: [hopper-3x1-medium-lite]\n    overrides: [{alpha: -1}]\n",
      "--alpha"),
     ("name: x\ngroups:\n  - algos: [omiga]\n    datasets: [hopper-3x1-medium-lite]\n    overrides: [{nope: 1}]\n",

@@ -311,8 +311,9 @@ def _group_from_yaml(raw: Any, where: str) -> Group:
         protocol_fields = {**protocol_fields, "seeds": tuple(protocol_fields["seeds"])}
     try:
         protocol = Protocol(**protocol_fields)
-    except OmigaInputError as error:
-        raise OmigaInputError(where, f"protocol: {error}") from None
+    except OmigaInputError as error:   # named by its YAML key, not by the CLI flag the config error names
+        key = f".{error.where.removeprefix('--').replace('-', '_')}" if error.where.startswith("--") else ""
+        raise OmigaInputError(where, f"protocol{key}: {error.problem}" if key else f"protocol: {error}") from None
     for algo in raw["algos"]:
         try:
             algorithm_entry(algo)
