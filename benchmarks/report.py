@@ -14,7 +14,7 @@ import re
 from pathlib import Path
 
 from omiga.bench.records import load_records
-from omiga.bench.report import CELLS_TEXT, prepare, protocol_text, results_table
+from omiga.bench.report import CELLS_TEXT, paper_settings_text, prepare, protocol_text, results_table
 from omiga.bench.speed_tables import algorithm_speed_table, speed_table
 
 HERE = Path(__file__).resolve().parent
@@ -23,23 +23,13 @@ ALGORITHMS_README = HERE.parent / "docs" / "algorithms" / "README.md"
 RECORDS = HERE.parent / "results" / "records"   # `omiga bench` writes them
 
 
-def mixed_precision_table(records: list[dict]) -> str:
-    rows = ["| dataset | steps | seeds | float32 final return | bfloat16 final return | difference | Welch t |",
-            "|---|---:|---:|---:|---:|---:|---:|"]
-    for r in records:
-        fp32, bf16 = (r["runs"][dt]["final_return_per_seed"] for dt in ("float32", "bfloat16"))
-        mean = lambda xs: sum(xs) / len(xs)
-        rows.append(f"| {r['dataset']} | {r['steps']} | {len(r['seeds'])} | {mean(fp32):.0f} +- {r['seed_std']['float32']:.0f} | "
-                    f"{mean(bf16):.0f} +- {r['seed_std']['bfloat16']:.0f} | {r['difference_of_means']:+.0f} | {r['welch_t']:+.2f} |")
-    return "\n".join(rows)
-
-
 def suite_table(records_dir: Path, suites: tuple[str, ...], smax: bool) -> str | None:
     """The reduced-protocol records of ``suites``, their SMAX or their MuJoCo rows, as one table in
     ``omiga report``'s layout; None while there are none."""
     paths = [p for suite in suites for p in sorted((records_dir / suite / "reduced").rglob("*.json"))]
     rows = [r for r in prepare(load_records(paths)) if (r["env"] == "smax") == smax]
-    return "\n\n".join([protocol_text(rows), results_table(rows), CELLS_TEXT]) if rows else None
+    parts = [protocol_text(rows), results_table(rows), paper_settings_text(rows), CELLS_TEXT]
+    return "\n\n".join(part for part in parts if part) if rows else None
 
 
 def blocks() -> dict[Path, dict[str, str]]:
@@ -48,9 +38,6 @@ def blocks() -> dict[Path, dict[str, str]]:
     readme = {"train_speed": speed_table(json.loads((results / "train_speed.json").read_text()))}
     if (results / "algorithm_speed.json").exists():
         readme["algorithm_speed"] = algorithm_speed_table(json.loads((results / "algorithm_speed.json").read_text()))
-    mixed = [json.loads(p.read_text()) for p in sorted(results.glob("mixed_precision_*.json"))]
-    if mixed:
-        readme["mixed_precision"] = mixed_precision_table(mixed)
     out = {HERE / "README.md": readme}
     for target, block, suites, smax in ((ALGORITHMS_README, "baselines", ("baselines",), False),
                                         (SMAX_DOC, "smax_results", ("baselines",), True),

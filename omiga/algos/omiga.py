@@ -30,7 +30,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from omiga.algos.base import Batch, LearnerSpec, MixedTDConfig, Metrics, Params, adam, apply_gradients, soft_update
-from omiga.config import PositiveFloat, UnitInterval, config_class
+from omiga.config import ComputeDtype, PositiveFloat, UnitInterval, config_class
 from omiga.nets.critics import Actor, LocalQ, LocalV, actor_action, actor_log_prob
 from omiga.nets.mixer import LocalWeightMixer, StateMixer, mix
 
@@ -50,6 +50,11 @@ class OmigaConfig(MixedTDConfig):
     """Adam learning rate of pi_i."""
     weighting: Literal["global", "none", "local"] = "global"
     """'global' (OMIGA), 'none' (omiga-w/o-w: w = 1 in the regulariser) or 'local' (omiga-local-w)."""
+    compute_dtype: ComputeDtype = "auto"
+    """As :class:`NetworkConfig`'s, but 'auto' by default: bfloat16 matmuls where the device has bf16 matrix
+    units, float32 elsewhere. The ``precision`` suite found bfloat16 OMIGA's final returns within seed noise of
+    float32's (Welch p >= 0.39, 200k steps x 3 seeds) on the five datasets it has compared, at 1.7-2.8x
+    float32's it/s on an AMX CPU (results/report/README.md)."""
 
 
 class OmigaState(struct.PyTreeNode):
