@@ -136,8 +136,13 @@ def _cli(capsys, *argv: str) -> tuple[int, str, str]:
     return code, out, err
 
 
-def test_cli_train_then_eval_then_resume(tmp_path, capsys):
-    """A real MaMuJoCo round trip on a tiny Hopper-shaped dataset: train, evaluate, re-evaluate, resume."""
+def test_cli_train_then_eval_then_resume(tmp_path, capsys, monkeypatch):
+    """A real MaMuJoCo round trip on a tiny Hopper-shaped dataset: train, evaluate, re-evaluate, resume (on a
+    machine where OMIGA's default 'auto' dtype resolves otherwise: the run keeps its float32)."""
+    from omiga import devices
+    from omiga.train.checkpoint import read_checkpoint
+
+    monkeypatch.setattr(devices, "has_bf16_matrix_units", lambda: False)
     path = save_hopper_shaped_dataset(tmp_path / "hopper.hdf5")
     out = tmp_path / "run"
     args = ["train", "--dataset", str(path), "--steps", "100", "--seeds", "0,1", "--log-every", "50",
@@ -153,9 +158,11 @@ def test_cli_train_then_eval_then_resume(tmp_path, capsys):
     assert code == 0, err
     evaluated = json.loads(stdout)
     np.testing.assert_allclose(evaluated["return_mean"], summary["final"]["return_mean"], rtol=1e-5)
+    monkeypatch.setattr(devices, "has_bf16_matrix_units", lambda: True)
     code, _, err = _cli(capsys, *args[:4], "200", *args[5:], "--resume")
     assert code == 0, err
     assert json.loads((out / "results.json").read_text())["step"] == 200
+    assert read_checkpoint(out / CHECKPOINT_NAME)["run"]["algo_config"]["compute_dtype"] == "float32"
 
 
 def test_a_run_folder_names_no_path_of_the_machine_it_trained_on(tmp_path, monkeypatch):

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from omiga.algos import ALGORITHMS, make_config
+from omiga.algos import ALGORITHMS, make_config, requested_compute_dtype
 from omiga.cli.options import add_config_flags, checked, given
 from omiga.config import PositiveInt, Seed, flag_name
 from omiga.errors import OmigaInputError
@@ -73,8 +73,10 @@ def run_train(args: argparse.Namespace) -> int:
     if defaults:
         print(f"{args.dataset}: the paper's settings {', '.join(f'{flag_name(k)} {v}' for k, v in defaults.items())} "
               "(a flag overrides them)")
-    result = train(args.dataset, args.algo, config, evaluate=not args.no_eval, resume=args.resume,
-                   **dataclasses.asdict(algo_config))
+    overrides = dataclasses.asdict(algo_config)
+    if "compute_dtype" in overrides:   # as asked: a resumed 'auto' run keeps the dtype it started with
+        overrides["compute_dtype"] = requested_compute_dtype(args.algo, chosen)
+    result = train(args.dataset, args.algo, config, evaluate=not args.no_eval, resume=args.resume, **overrides)
     summary = json.loads((result.out_dir / "results.json").read_text())
     behaviour = summary["run"]["behaviour_return"]
     print(f"trained {summary['run']['algo']} for {result.step} steps x {len(config.seeds)} seed(s) "
