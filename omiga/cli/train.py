@@ -7,14 +7,13 @@ Every field of the chosen algorithm's config is a flag (``--alpha``, ``--q-lr``,
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import shutil
 from pathlib import Path
 
 import numpy as np
 
-from omiga.algos import ALGORITHMS, make_config, requested_compute_dtype
+from omiga.algos import ALGORITHMS, make_config
 from omiga.cli.options import add_config_flags, checked, given
 from omiga.config import PositiveInt, Seed, flag_name
 from omiga.errors import OmigaInputError
@@ -58,7 +57,7 @@ def run_train(args: argparse.Namespace) -> int:
     # Every option is checked before anything is read or written.
     chosen = given(args, ALGO_PREFIX)
     defaults = dataset_defaults(args.dataset, args.algo, chosen)
-    algo_config = make_config(args.algo, **{**defaults, **chosen})
+    make_config(args.algo, **{**defaults, **chosen})   # checked here, before anything is read or written
     train_fields = given(args, TRAIN_PREFIX)
     train_fields.setdefault("out_dir", f"runs/{str(args.dataset).replace('/', '_')}/{args.algo.replace('/', '')}")
     if args.no_tensorboard:
@@ -73,10 +72,9 @@ def run_train(args: argparse.Namespace) -> int:
     if defaults:
         print(f"{args.dataset}: the paper's settings {', '.join(f'{flag_name(k)} {v}' for k, v in defaults.items())} "
               "(a flag overrides them)")
-    overrides = dataclasses.asdict(algo_config)
-    if "compute_dtype" in overrides:   # as asked: a resumed 'auto' run keeps the dtype it started with
-        overrides["compute_dtype"] = requested_compute_dtype(args.algo, chosen)
-    result = train(args.dataset, args.algo, config, evaluate=not args.no_eval, resume=args.resume, **overrides)
+    # the options as given (train() applies the paper's settings and builds the same config): a built config
+    # would carry 'auto' resolved on this machine, where a resumed 'auto' run keeps the dtype it started with
+    result = train(args.dataset, args.algo, config, evaluate=not args.no_eval, resume=args.resume, **chosen)
     summary = json.loads((result.out_dir / "results.json").read_text())
     behaviour = summary["run"]["behaviour_return"]
     print(f"trained {summary['run']['algo']} for {result.step} steps x {len(config.seeds)} seed(s) "
