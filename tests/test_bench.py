@@ -19,8 +19,8 @@ from helpers import jax_cache_env, save_hopper_shaped_dataset
 
 from omiga import devices
 from omiga.bench.records import REQUIRED, load_records, read_record, record_path
-from omiga.bench.runner import (LOCK_FILE, WALL_FILE, _device, _devices_of, _pinned_pool, _train_seconds, cell_state,
-                                core_slices, is_recorded, run_dir_of, run_sweep, train_cell)
+from omiga.bench.runner import (LOCK_FILE, WALL_FILE, _device, _devices_of, _pinned_pool, _timed_call, _train_seconds,
+                                cell_state, core_slices, is_recorded, run_dir_of, run_sweep, train_cell)
 from omiga.bench.suites import PROTOCOLS, get_suite, load_suite_file, named_suites
 from omiga.errors import OmigaInputError
 
@@ -138,6 +138,21 @@ def test_training_time_is_summed_over_log_rows(tmp_path):
     assert _train_seconds(tmp_path) == pytest.approx(100 / 50 + 200 / 100)
 
 
+def test_a_call_keeps_its_wall_time_current_while_it_runs(tmp_path):
+    path = tmp_path / WALL_FILE
+    calls = [{"seconds": 7.0, "commit": "a", "device": "cpu (A)"}]
+    with _timed_call(path, calls, {"commit": "b", "device": "cpu (B)"}, beat=0.05):
+        assert json.loads(path.read_text())[-1]["seconds"] == 0.0   # written before the body runs
+        time.sleep(0.5)
+        beating = json.loads(path.read_text())   # what a kill -9 now would leave
+        assert beating[0] == calls[0] and beating[-1]["commit"] == "b" and 0.3 <= beating[-1]["seconds"] <= 0.5
+    final = json.loads(path.read_text())
+    assert len(final) == 2 and final == calls and final[-1]["seconds"] >= 0.5
+    with pytest.raises(RuntimeError), _timed_call(path, calls, {"commit": "c", "device": "cpu (C)"}, beat=60):
+        raise RuntimeError("training failed")
+    assert [c["commit"] for c in json.loads(path.read_text())] == ["a", "b", "c"]   # a failed call counts too
+
+
 def test_a_cell_with_an_unreadable_checkpoint_says_so(tmp_path):
     (cell,) = [c for c in get_suite("smoke").cells("reduced") if c.algo == "bc"]
     folder = run_dir_of(tmp_path / "runs", cell)
@@ -152,8 +167,9 @@ def test_sweep_killed_midway_resumes_without_losing_or_duplicating_records(tmp_p
     suite = load_suite_file(tiny_suite)
     cells = suite.cells("custom")
     first = run_dir_of(runs, cells[0])
+    started = time.time()
     process = _bench(tiny_suite, runs, records)
-    deadline = time.time() + 240
+    deadline = started + 240
     while not (first / "checkpoint.msgpack").exists():  # killed in the middle of the first cell's training
         assert process.poll() is None, process.stdout.read()
         assert time.time() < deadline, "the sweep never wrote a checkpoint"
@@ -162,7 +178,7 @@ def test_sweep_killed_midway_resumes_without_losing_or_duplicating_records(tmp_p
     process.wait()
     assert not any(records.rglob("seed*.json")), "a record was written before its run finished"
     (killed,) = json.loads((first / WALL_FILE).read_text())   # the killed call still says where it trained
-    assert killed["seconds"] is None and killed["device"] and killed["commit"]
+    assert killed["device"] and killed["commit"] and 0.0 <= killed["seconds"] < time.time() - started
     partly, new = (cell_state(runs, records, "tiny", "custom", c) for c in cells)
     assert re.fullmatch(r"partly trained: step [\d,]+ of [\d,]+", partly) and new == "new"
 

@@ -14,7 +14,8 @@ A record is written once, atomically, when its run has finished, at
   (score and win rate null where they do not apply), the last one being ``final``;
 - ``final``: the last evaluation;
 - ``iterations_per_s`` (gradient steps per second of this seed's batch, training only),
-  ``train_seconds``, ``wall_seconds`` (the cell's, all completed calls together), ``commit`` (of the last call
+  ``train_seconds``, ``wall_seconds`` (the cell's, all calls together; a call killed midway counts up
+  to its last beat, at most 30 s short), ``commit`` (of the last call
   that trained it: a cell shared by suites may be recorded later, by other code), ``device`` (where it
   trained: JAX platform and kind, CPU model, whether the CPU has bf16 matrix units, the cores XLA could use;
   a run resumed on another machine names each, ``; ``-separated), ``finished`` (UTC ISO time).

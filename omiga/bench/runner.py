@@ -46,8 +46,11 @@ from omiga.progress import progress_bar
 Backend = Literal["local", "ray"]
 BACKENDS = ("local", "ray")
 WALL_FILE = "bench_calls.json"
-"""Per run folder: every completed call, ``{"seconds", "commit"}`` (commit null for a call that only read the
-finished run back), so a resumed or shared cell's record counts all the wall time and names the code that trained it."""
+"""Per run folder: every call, ``{"seconds", "commit", "device"}`` (commit and device null for a call that only
+read the finished run back), so a resumed or shared cell's record counts all the wall time and names the code
+and machines that trained it. ``seconds`` is rewritten every :data:`WALL_BEAT_SECONDS` while the call runs, so a
+call killed midway still counts up to its last beat (files from before the beat have null for a killed call)."""
+WALL_BEAT_SECONDS = 30.0
 LOCK_FILE = "bench.lock"
 
 
@@ -218,22 +221,46 @@ def train_cell(suite: str, protocol: str, cell: Cell, run_dir: str) -> list[dict
     folder = Path(run_dir)
     p = cell.protocol
     with _exclusive(folder):
-        start = time.perf_counter()
         trains = not _finished(folder, p.steps)
         calls = json.loads((folder / WALL_FILE).read_text()) if (folder / WALL_FILE).exists() else []
-        if trains:
-            # written before training, so a call killed midway still says on which machine it trained
-            calls.append({"seconds": None, "commit": code_version(), "device": _device()})
-            write_atomic(folder / WALL_FILE, json.dumps(calls).encode())
-            config = TrainConfig(steps=p.steps, seeds=p.seeds, eval_every=p.eval_every, eval_episodes=p.eval_episodes,
-                                 checkpoint_every=p.checkpoint_every, log_every=min(1000, p.checkpoint_every),
-                                 out_dir=str(folder), progress=False)
-            train(cell.dataset, cell.algo, config, resume=(folder / CHECKPOINT_NAME).exists(), **dict(cell.overrides))
-        else:
-            calls.append({"seconds": None, "commit": None, "device": None})
-        calls[-1]["seconds"] = round(time.perf_counter() - start, 2)
-        write_atomic(folder / WALL_FILE, json.dumps(calls).encode())
+        # the machine is named before training, so a call killed midway still says where it trained
+        this_call = {"commit": code_version(), "device": _device()} if trains else {"commit": None, "device": None}
+        with _timed_call(folder / WALL_FILE, calls, this_call):
+            if trains:
+                config = TrainConfig(steps=p.steps, seeds=p.seeds, eval_every=p.eval_every, eval_episodes=p.eval_episodes,
+                                     checkpoint_every=p.checkpoint_every, log_every=min(1000, p.checkpoint_every),
+                                     out_dir=str(folder), progress=False)
+                train(cell.dataset, cell.algo, config, resume=(folder / CHECKPOINT_NAME).exists(), **dict(cell.overrides))
         return cell_records(suite, protocol, cell, folder, calls)
+
+
+@contextlib.contextmanager
+def _timed_call(path: Path, calls: list[dict[str, Any]], call: dict[str, Any],
+                beat: float = WALL_BEAT_SECONDS) -> Iterator[None]:
+    """Append ``call`` to ``calls`` and keep its ``seconds`` current in ``path`` while the body runs: written
+    at the start, every ``beat`` seconds from a background thread, and exactly at the end."""
+    start = time.perf_counter()
+    calls.append({"seconds": 0.0, **call})
+    lock, stop = threading.Lock(), threading.Event()
+
+    def write() -> None:
+        with lock:   # the beat and the final write never interleave
+            calls[-1]["seconds"] = round(time.perf_counter() - start, 2)
+            write_atomic(path, json.dumps(calls).encode())
+
+    def beat_until_stopped() -> None:
+        while not stop.wait(beat):
+            write()
+
+    write()
+    beater = threading.Thread(target=beat_until_stopped, name="omiga-wall-beat", daemon=True)
+    beater.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        beater.join()
+        write()
 
 
 @contextlib.contextmanager
