@@ -54,10 +54,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run_train(args: argparse.Namespace) -> int:
     from omiga.train.run import dataset_defaults, train
 
-    # Every option is checked before anything is read or written.
     chosen = given(args, ALGO_PREFIX)
     defaults = dataset_defaults(args.dataset, args.algo, chosen)
-    make_config(args.algo, **{**defaults, **chosen})   # checked here, before anything is read or written
+    make_config(args.algo, **{**defaults, **chosen})   # every option is checked before anything is read or written
     train_fields = given(args, TRAIN_PREFIX)
     train_fields.setdefault("out_dir", f"runs/{str(args.dataset).replace('/', '_')}/{args.algo.replace('/', '')}")
     if args.no_tensorboard:
