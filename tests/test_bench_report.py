@@ -326,6 +326,29 @@ def test_precision_says_whether_each_side_has_levelled_off() -> None:
     assert "float32: too few evaluations to tell" in report.precision_section(report.prepare(short))
 
 
+def test_interval_estimates_are_per_training_length(tmp_path: Path) -> None:
+    """Two datasets trained 5,000 steps and two trained 1,000,000: each length gets its own estimates, of its own
+    datasets only, and its own figure."""
+    def lengthened(record: dict[str, Any]) -> dict[str, Any]:
+        evaluations = [{**e, "step": e["step"] * 200} for e in record["evaluations"]]
+        return {**record, "evaluations": evaluations, "final": evaluations[-1]}
+
+    short = [make_record("table1-mujoco", d, a, s) for d in ("hopper-3x1-expert-lite", "ant-2x4-expert-lite")
+             for a in ("bc", "omiga") for s in SEEDS]
+    long = [lengthened(make_record("table1-mujoco", d, a, s)) for d in ("hopper-3x1-medium-lite", "ant-2x4-medium-lite")
+            for a in ("bc", "omiga") for s in SEEDS]
+    text = report.aggregates_text(report.prepare(short + long), tmp_path, "t", reps=100)
+    assert text.startswith("One set per training length (5,000, 1,000,000 gradient steps)")
+    first, second = text.split("#### ")[1:]
+    assert first.startswith("5,000 gradient steps") and second.startswith("1,000,000 gradient steps")
+    assert "(hopper-3x1-expert-lite, ant-2x4-expert-lite)" in first and "medium" not in first
+    assert "(hopper-3x1-medium-lite, ant-2x4-medium-lite)" in second and "expert" not in second
+    alone = report.interval_estimates(report.score_matrices(report.prepare(long))[0], reps=100)
+    assert f"| omiga | {alone['omiga']['IQM'][0]:.1f} [{alone['omiga']['IQM'][1]:.1f}, " in second
+    for name in ("aggregates-5000-steps.png", "aggregates-1000000-steps.png"):
+        assert (tmp_path / "t" / name).read_bytes().startswith(PNG) and f"(t/{name})" in text
+
+
 def test_omiga_is_tested_against_its_data_and_bc_per_dataset() -> None:
     """OMIGA 120 above BC with a seed std near 15 is above both; shifted onto BC it is level with BC; a dataset
     without BC has no row; the p-values are scipy's."""

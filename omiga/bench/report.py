@@ -670,20 +670,36 @@ def table_section(suite: str, protocol: str, records: list[Record], out_dir: Pat
 
 
 def aggregates_text(records: list[Record], out_dir: Path, folder: str, reps: int) -> str:
-    """The interval estimates' explanation, table and figure (written), or one sentence why there are none."""
+    """The interval estimates, one set per training length of the table (pooling 5k-step cells with 1M-step
+    ones would aggregate two protocols), or one sentence why there are none."""
+    by_length: dict[int, list[Record]] = defaultdict(list)
+    for record in records:
+        by_length[record["final"]["step"]].append(record)
+    if len(by_length) == 1:
+        return _aggregates_of(records, out_dir, f"{folder}/aggregates.png", folder, reps)
+    lengths = sorted(by_length)
+    return f"One set per training length ({', '.join(f'{steps:,}' for steps in lengths)} gradient steps): " \
+           "pooled, they would aggregate different protocols.\n\n" + "\n\n".join(
+               f"#### {steps:,} gradient steps\n\n" + _aggregates_of(
+                   by_length[steps], out_dir, f"{folder}/aggregates-{steps}-steps.png", f"{folder}, {steps:,} steps", reps)
+               for steps in lengths)
+
+
+def _aggregates_of(records: list[Record], out_dir: Path, figure: str, title: str, reps: int) -> str:
+    """The interval estimates of ``records``: explanation, table and figure (written to ``out_dir/figure``)."""
     found = score_matrices(records)
     if found is None:
         return "None: they need normalised scores of every column on at least 2 datasets."
     matrices, datasets, n = found
     estimates = interval_estimates(matrices, reps)
-    figures.save_figure(figures.intervals_figure(f"{folder}: {len(datasets)} datasets, {n} seeds each", estimates),
-                        out_dir / folder / "aggregates.png")
+    figures.save_figure(figures.intervals_figure(f"{title}: {len(datasets)} datasets, {n} seeds each", estimates),
+                        out_dir / figure)
     return (f"Final normalised scores of the {len(datasets)} datasets where every column has them "
             f"({', '.join(datasets)}), each cell cut to its {n} lowest seeds ({n}: the fewest seeds of any of these "
             f"cells), as a [seeds x datasets] matrix per column. Aggregates from `rliable.metrics` (optimality gap "
             f"below 100); 95% CIs by stratified bootstrap (seeds resampled with replacement within each dataset, "
             f"as rliable's `StratifiedBootstrap`; percentile intervals; {reps} replications, numpy seed 0).\n\n"
-            + intervals_table(estimates) + f"\n\n![aggregates]({folder}/aggregates.png)")
+            + intervals_table(estimates) + f"\n\n![aggregates]({figure})")
 
 
 def curves_text(records: list[Record], out_dir: Path, folder: str) -> str:
