@@ -241,12 +241,11 @@ def _timed_call(path: Path, calls: list[dict[str, Any]], call: dict[str, Any],
     at the start, every ``beat`` seconds from a background thread, and exactly at the end."""
     start = time.perf_counter()
     calls.append({"seconds": 0.0, **call})
-    lock, stop = threading.Lock(), threading.Event()
+    stop = threading.Event()
 
-    def write() -> None:
-        with lock:   # the beat and the final write never interleave
-            calls[-1]["seconds"] = round(time.perf_counter() - start, 2)
-            write_atomic(path, json.dumps(calls).encode())
+    def write() -> None:   # never concurrent: the beat thread starts after the first write and is joined before the last
+        calls[-1]["seconds"] = round(time.perf_counter() - start, 2)
+        write_atomic(path, json.dumps(calls).encode())
 
     def beat_until_stopped() -> None:
         while not stop.wait(beat):
