@@ -11,7 +11,7 @@ from helpers import make_synthetic_dataset
 
 from omiga.algos import LearnerSpec, make_learner
 from omiga.algos.base import Batch
-from omiga.algos.icq import advantage, masked_twin_td_loss, position_decay, softmax_weights
+from omiga.algos.icq import advantage, critic_weights, masked_twin_td_loss, position_decay, softmax_weights
 from omiga.nets import policies
 from omiga.train.sampler import next_row_index, sample_batch, to_device
 
@@ -32,8 +32,24 @@ def test_equations_on_a_hand_computed_example():
     per_agent = softmax_weights(jnp.array([[0.0, 5.0], [np.log(3.0), 5.0]]), 1.0)
     np.testing.assert_allclose(np.asarray(per_agent), [[0.5, 1.0], [1.5, 1.0]], rtol=1e-6)
 
+    # The critic's weights are clipped at 1: the best of values spread over many beta would otherwise carry
+    # about n times its bootstrap (n = 3 here), and the backup would amplify instead of contract.
+    spread, boot = jnp.array([0.0, 100.0, 200.0]), jnp.ones(3)
+    np.testing.assert_allclose(np.asarray(softmax_weights(spread, 10.0, boot)), [0.0, 0.0, 3.0], atol=1e-3)
+    np.testing.assert_allclose(np.asarray(critic_weights(spread, 10.0, boot, 1.0)), [0.0, 0.0, 1.0], atol=1e-3)
+    np.testing.assert_allclose(np.asarray(critic_weights(x, 1.0, jnp.ones(2), 1.0)), [0.5, 1.0], rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(critic_weights(x, 1.0, jnp.ones(2), 2.0)), [0.5, 1.5], rtol=1e-6)
+
     np.testing.assert_allclose(np.asarray(position_decay(jnp.array([0.0, 0.0, 1.0, 0.0, 0.0]), 0.5)),
                                [1.0, 0.5, 1.0, 0.5, 0.25])  # k = 0, 1, 0 (terminal row), 1, 2
+    # The critic's weights are clipped at 1: the best of values spread over many beta would otherwise carry
+    # about n times its bootstrap (n = 3 here), and the backup would amplify instead of contract.
+    spread, boot = jnp.array([0.0, 100.0, 200.0]), jnp.ones(3)
+    np.testing.assert_allclose(np.asarray(softmax_weights(spread, 10.0, boot)), [0.0, 0.0, 3.0], atol=1e-3)
+    np.testing.assert_allclose(np.asarray(critic_weights(spread, 10.0, boot, 1.0)), [0.0, 0.0, 1.0], atol=1e-3)
+    np.testing.assert_allclose(np.asarray(critic_weights(x, 1.0, jnp.ones(2), 1.0)), [0.5, 1.0], rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(critic_weights(x, 1.0, jnp.ones(2), 2.0)), [0.5, 1.5], rtol=1e-6)
+
     np.testing.assert_allclose(np.asarray(position_decay(jnp.array([1.0, 0.0]), 0.5)), [1.0, 0.5])
 
     q_tot, y = jnp.array([[1.0, 2.0, 7.0], [0.0, 4.0, 7.0]]), jnp.array([2.0, 2.0, 0.0])
@@ -97,7 +113,7 @@ def _expected_losses(learner, state, new_state, batch: Batch, key: jax.Array, li
     else:
         boot = valid * (1 - terminal)
         e = np.where(boot > 0, np.exp(next_q_tot / c.beta_critic - np.max(next_q_tot[boot > 0] / c.beta_critic)), 0.0)
-        omega = boot.sum() * e / e.sum()
+        omega = np.minimum(boot.sum() * e / e.sum(), c.critic_weight_clip)
         decay = np.ones(B)
     y = np.asarray(batch.reward) + c.gamma * (1 - terminal) * omega * next_q_tot
     w, b = (np.asarray(x) for x in learner.mixer.apply(p["mixer"], batch.state, batch.obs))

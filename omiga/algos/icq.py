@@ -12,12 +12,16 @@ with twin local heads Q_{h,i} (h = 1, 2; min over heads wherever one value is ne
 
 Each gradient step (ICQ's order: critic, then actor with the updated critic):
 
-1. critic (:func:`softmax_weights`, :func:`omiga.algos.omiga.td_target`, :func:`masked_twin_td_loss`)
+1. critic (:func:`critic_weights`, :func:`omiga.algos.omiga.td_target`, :func:`masked_twin_td_loss`)
        Q'_tot = sum_i w'_i(s') min_h Q'_{h,i}(o'_i, a'_i) + b'(s')        (target nets, a' = the data's next action)
-       omega_b = n x softmax_b(Q'_tot,b / beta_critic) over the n rows that bootstrap   (mean 1; held fixed)
+       omega_b = min(n x softmax_b(Q'_tot,b / beta_critic), 1) over the n rows that bootstrap   (held fixed)
        y = r + gamma (1 - terminal) omega Q'_tot
        L_Q = sum_h mean_rows (sum_i w_i Q_{h,i}(o_i, a_i) + b - y)^2.
    Without the factor n the weights sum to 1 and the bootstrap all but vanishes (a nearly myopic critic).
+   Without the clip at 1 (ICQ's continuous-control reference code clips there) one row can carry up to n times
+   its bootstrap: the backup is no longer a gamma-contraction and the critic diverges where Q'_tot spreads over
+   many beta_critic across the batch (MaMuJoCo: Q_tot reached about 2e9 within 5k steps on
+   hopper-3x1-medium-lite). Clipped, a bootstrap is only ever down-weighted, the more the lower its value.
 2. actor (:func:`advantage`, :func:`softmax_weights`, :func:`omiga.algos.omiga.weighted_log_likelihood`)
        A_i = min_h Q_{h,i}(o_i, a_i) - E_{a ~ pi_i(.|o_i)} min_h Q_{h,i}(o_i, a)
        (discrete: the exact expectation over available actions; continuous: the mean over ``policy_samples``
@@ -67,6 +71,9 @@ class IcqConfig(MixedTDConfig):
 
     beta_critic: PositiveFloat = 10.0
     """Temperature of the critic's softmax weights over the batch (the OMIGA paper's 'Lagrangian coefficient' 10)."""
+    critic_weight_clip: PositiveFloat = 1.0
+    """Upper bound of the critic's weights omega (ICQ's continuous-control code: 1, which keeps the backup a
+    gamma-contraction; the batch size or more switches the clip off)."""
     beta_actor: PositiveFloat = 10.0
     """Temperature of the actor's softmax weights over the batch (10, as the critic's)."""
     policy_lr: UnitInterval = 5e-4
@@ -77,7 +84,8 @@ class IcqConfig(MixedTDConfig):
     """lambda of the lineage's (lambda gamma)^k position weights (used only by compat='lineage'; its code: 0.8)."""
     compat: Compat = "none"
     """'none': ICQ as defined. 'lineage' is NOT the method: it reproduces the public code's defects (no B
-    factor on the softmax weights; TD errors weighted by (lambda gamma)^k, k the position in the minibatch)."""
+    factor on the softmax weights, which then need no clip; TD errors weighted by (lambda gamma)^k, k the
+    position in the minibatch)."""
 
 
 class IcqState(struct.PyTreeNode):
@@ -101,6 +109,12 @@ def softmax_weights(x: jnp.ndarray, beta: float, mask: jnp.ndarray | None = None
     e = jnp.exp(jnp.where(mask > 0, z - jnp.where(jnp.isfinite(top), top, 0.0), -jnp.inf))
     weights = e / jnp.maximum(jnp.sum(e, axis=0, keepdims=True), jnp.finfo(x.dtype).tiny)
     return weights * jnp.sum(jnp.broadcast_to(mask, x.shape), axis=0, keepdims=True) if scaled else weights
+
+
+def critic_weights(next_q_tot: jnp.ndarray, beta: float, bootstraps: jnp.ndarray, clip: float) -> jnp.ndarray:
+    """omega = min(n x softmax(Q'_tot / beta) over the n bootstrapping rows, clip): the implicit constraint's
+    weights on each row's bootstrap; with clip <= 1 a bootstrap is never amplified (a gamma-contraction)."""
+    return jnp.minimum(softmax_weights(next_q_tot, beta, bootstraps), clip)
 
 
 def advantage(q_taken: jnp.ndarray, baseline: jnp.ndarray) -> jnp.ndarray:
@@ -183,7 +197,7 @@ class Icq:
             omega = softmax_weights(next_q_tot, c.beta_critic, scaled=False)
             row_weight = position_decay(batch.terminal, c.td_lambda * c.gamma)
         else:
-            omega = softmax_weights(next_q_tot, c.beta_critic, bootstraps)
+            omega = critic_weights(next_q_tot, c.beta_critic, bootstraps, c.critic_weight_clip)
             row_weight = jnp.ones_like(batch.reward)
         y = td_target(batch.reward, batch.terminal, c.gamma, omega * next_q_tot)
 
