@@ -388,3 +388,9 @@ def test_a_record_trained_with_another_config_is_stale_and_trains_again(tmp_path
     path.write_text(json.dumps({**record, "algo_config": {**config, "alpha": 10.0}}))
     assert not is_recorded(tmp_path, "stale", "custom", cell)
     assert "stale: recorded with alpha 10.0 (now 1.0): trains again" in cell_state(tmp_path / "runs", tmp_path, "stale", "custom", cell)
+    # A field added since counts only where its config says the record trained otherwise (ICQ's weight clip).
+    icq = Cell("icq", "hopper-3x1-medium-lite", (), Protocol(steps=100, seeds=(0,), eval_every=0, checkpoint_every=100))
+    unclipped = {k: v for k, v in json.loads(json.dumps(icq.trained_config())).items() if k != "critic_weight_clip"}
+    assert icq.config_differences(unclipped) == ["critic_weight_clip inf (now 1.0)"]
+    assert icq.config_differences({k: v for k, v in unclipped.items() if k != "beta_actor"}) == \
+        ["critic_weight_clip inf (now 1.0)"]

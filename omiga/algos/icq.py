@@ -69,6 +69,10 @@ from omiga.nets.mixer import StateMixer, mix
 class IcqConfig(MixedTDConfig):
     """ICQ hyperparameters (shared settings: the OMIGA paper's)."""
 
+    BEHAVIOUR_BEFORE: ClassVar[dict[str, Any]] = {"critic_weight_clip": float("inf")}
+    """Fields added after records were made, each with the value that trains as before it existed: a record
+    without ``critic_weight_clip`` was trained unclipped, so it is stale (omiga.bench.suites.Cell)."""
+
     beta_critic: PositiveFloat = 10.0
     """Temperature of the critic's softmax weights over the batch (the OMIGA paper's 'Lagrangian coefficient' 10)."""
     critic_weight_clip: PositiveFloat = 1.0

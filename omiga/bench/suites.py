@@ -98,9 +98,12 @@ class Cell:
 
     def config_differences(self, recorded: dict[str, Any]) -> list[str]:
         """Where a run's recorded ``algo_config`` is not what the cell trains now, e.g. ``alpha 10.0 (now 1.0)``
-        for a paper setting that came later; fields the record lacks (added since, at their old behaviour) and an
-        'auto' compute dtype (either dtype is one) do not count."""
+        for a paper setting that came later. A field the record lacks was added since: it counts only where its
+        config declares (``BEHAVIOUR_BEFORE``) that the record trained otherwise than the field's value now. An
+        'auto' compute dtype (either dtype is one) does not count."""
         now = json.loads(json.dumps(self.trained_config()))
+        before = getattr(algorithm_entry(self.algo).config, "BEHAVIOUR_BEFORE", {})
+        recorded = {**{k: v for k, v in before.items() if k in now}, **recorded}
         return [f"{k} {recorded[k]} (now {now[k]})" for k in now
                 if k in recorded and recorded[k] != now[k] and not (k == "compute_dtype" and now[k] == "auto")]
 
