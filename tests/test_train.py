@@ -151,6 +151,7 @@ def test_cli_train_then_eval_then_resume(tmp_path, capsys, monkeypatch):
     code, stdout, err = _cli(capsys, *args)
     assert code == 0, err
     assert "seed 0: return" in stdout and "dataset behaviour return" in stdout
+    assert "mean over seeds: return" in stdout
     summary = json.loads((out / "results.json").read_text())
     assert [h["step"] for h in summary["history"]] == [50, 100]
     assert summary["run"]["algo_config"]["hidden"] == [16, 16]
@@ -209,3 +210,12 @@ def test_cli_bad_input_is_one_line_and_exit_2(tmp_path, capsys, argv, needle):
     assert code == 2
     lines = err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("omiga: error:") and needle in lines[0], err
+
+
+def test_one_seed_prints_no_spread_over_seeds(capsys):
+    from omiga.cli.train import _print_returns
+
+    _print_returns(np.array([[1.0, 3.0]]), [5.0], [7])
+    assert capsys.readouterr().out == "seed 7: return 2.0 +- 1.0 over 2 episodes, normalised score 5.0\n"
+    _print_returns(np.array([[1.0, 3.0], [5.0, 5.0]]), None, [0, 1])
+    assert capsys.readouterr().out.splitlines()[-1] == "mean over seeds: return 3.5 +- 1.5"

@@ -100,8 +100,11 @@ def _print_returns(returns: np.ndarray, scores: list[float] | None, seeds: list[
         score = f", normalised score {scores[i]:.1f}" if scores else ""
         wins = f", win rate {100 * win_rates[i]:.0f}%" if win_rates else ""
         print(f"seed {seed}: return {returns[i].mean():.1f} +- {returns[i].std():.1f} over {returns.shape[1]} episodes{score}{wins}")
+    if len(seeds) == 1:   # the seed's line says it all: one seed has no spread over seeds
+        return
     wins = f", win rate {100 * np.mean(win_rates):.0f}%" if win_rates else ""
-    print(f"mean over seeds: return {returns.mean(axis=1).mean():.1f} +- {returns.mean(axis=1).std():.1f}{wins}")
+    per_seed = returns.mean(axis=1)
+    print(f"mean over seeds: return {per_seed.mean():.1f} +- {per_seed.std():.1f}{wins}")
 
 
 def run_eval(args: argparse.Namespace) -> int:
