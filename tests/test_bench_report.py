@@ -188,7 +188,7 @@ def test_alpha_and_ablation_sections_only_where_their_records_are(built: tuple[P
 def test_interval_estimates_are_reproducible_and_centred_on_the_scores(built: tuple[Path, str]) -> None:
     text = section(built[1], "table1-mujoco")
     records = report.prepare(r for r in fixture_records() if r["suite"] == "table1-mujoco")
-    matrices, datasets, n = report.score_matrices(records)
+    matrices, datasets, n, left_out = report.score_matrices(records)
     # ant-2x4-expert-lite lacks icq; hopper-3x1-expert-lite's bc cell has 2 seeds, so every cell is cut to 2.
     assert datasets == ["hopper-3x1-expert-lite", "hopper-3x1-medium-lite", "ant-2x4-medium-lite"] and n == 2
     expected = np.mean([final_return(d, "omiga", s) / 10 for d in datasets for s in SEEDS[:2]])
@@ -198,6 +198,17 @@ def test_interval_estimates_are_reproducible_and_centred_on_the_scores(built: tu
     assert point == pytest.approx(expected) and low <= point <= high
     assert f"| omiga | {first['omiga']['IQM'][0]:.1f} [" in text
     assert "3 datasets where every column has them" in text and "2 lowest seeds" in text
+    assert left_out == [] and "Left out" not in text
+
+    # A column on 1 of the 4 datasets (a sweep under way) is left out and named, not cut every column to 1.
+    partial = records + report.prepare([make_record("table1-mujoco", "ant-2x4-medium-lite", "omiga-w/o-w", s)
+                                         for s in SEEDS])
+    matrices, datasets, n, left_out = report.score_matrices(partial)
+    assert sorted(matrices) == ["bc", "icq", "omiga"] and len(datasets) == 3 and left_out == ["omiga-w/o-w (1 of 4)"]
+    # While fewer than 2 datasets are common, the column with the fewest goes (icq: 3 of 4, omiga alone: 2).
+    two = [r for r in records if r["dataset"] in ("hopper-3x1-medium-lite", "ant-2x4-expert-lite")]
+    matrices, datasets, n, left_out = report.score_matrices(two)
+    assert sorted(matrices) == ["bc", "omiga"] and left_out == ["icq (1 of 2)"]
 
 
 def test_marl_eval_json_holds_the_records_in_marl_evals_layout(built: tuple[Path, str]) -> None:

@@ -506,18 +506,31 @@ def precision_section(records: list[Record]) -> str | None:
 
 
 # ---------------------------------------------------------------------------------- interval estimates
-def score_matrices(records: list[Record]) -> tuple[dict[str, np.ndarray], list[str], int] | None:
-    """Per column a [runs, datasets] matrix of final normalised scores over the datasets where every column has
-    scores, each cell cut to its ``n`` lowest seeds (``n`` the smallest seed count among them); returns
-    (matrices, datasets, n), or None when fewer than 2 datasets qualify."""
+def score_matrices(records: list[Record]) -> tuple[dict[str, np.ndarray], list[str], int, list[str]] | None:
+    """Per column a [runs, datasets] matrix of final normalised scores over the datasets where every column kept
+    has scores, each cell cut to its ``n`` lowest seeds (``n`` the smallest seed count among them); returns
+    (matrices, datasets, n, left-out columns), or None when fewer than 2 datasets qualify.
+
+    A column is left out when it has scores on fewer than half as many datasets as the best-covered column (a
+    sweep under way), and, while fewer than 2 datasets qualify, the kept column with the fewest: one such column
+    would otherwise shrink every column's estimate to its few datasets."""
     columns, cells = column_order(records), group(records, "dataset", "column")
-    datasets = [d for d in dataset_order(records)
-                if all((d, c) in cells and has_final(cells[d, c], "normalised_score") for c in columns)]
-    if len(datasets) < 2:
+    covered = {c: [d for d in dataset_order(records) if (d, c) in cells and has_final(cells[d, c], "normalised_score")]
+               for c in columns}
+    most = max(len(v) for v in covered.values())
+    kept = [c for c in columns if 2 * len(covered[c]) >= most]
+
+    def common(kept: list[str]) -> list[str]:
+        return [d for d in dataset_order(records) if all(d in covered[c] for c in kept)]
+
+    while len(kept) > 1 and len(common(kept)) < 2:
+        kept.remove(min(kept, key=lambda c: len(covered[c])))
+    datasets = common(kept)
+    if not kept or len(datasets) < 2:
         return None
-    n = min(len(cells[d, c]) for d in datasets for c in columns)
-    return {c: np.stack([finals(cells[d, c][:n], "normalised_score") for d in datasets], axis=1)
-            for c in columns}, datasets, n
+    n = min(len(cells[d, c]) for d in datasets for c in kept)
+    return ({c: np.stack([finals(cells[d, c][:n], "normalised_score") for d in datasets], axis=1) for c in kept},
+            datasets, n, [f"{c} ({len(covered[c])} of {most})" for c in columns if c not in kept])
 
 
 def stratified_bootstrap(scores: np.ndarray, reps: int, rng: np.random.Generator) -> np.ndarray:
@@ -690,11 +703,13 @@ def _aggregates_of(records: list[Record], out_dir: Path, figure: str, title: str
     found = score_matrices(records)
     if found is None:
         return "None: they need normalised scores of every column on at least 2 datasets."
-    matrices, datasets, n = found
+    matrices, datasets, n, left_out = found
     estimates = interval_estimates(matrices, reps)
     figures.save_figure(figures.intervals_figure(f"{title}: {len(datasets)} datasets, {n} seeds each", estimates),
                         out_dir / figure)
-    return (f"Final normalised scores of the {len(datasets)} datasets where every column has them "
+    skipped = (f"Left out, with scores on too few of the datasets (its count against the best-covered column's): "
+               f"{', '.join(left_out)}. " if left_out else "")
+    return (skipped + f"Final normalised scores of the {len(datasets)} datasets where every column has them "
             f"({', '.join(datasets)}), each cell cut to its {n} lowest seeds ({n}: the fewest seeds of any of these "
             f"cells), as a [seeds x datasets] matrix per column. Aggregates from `rliable.metrics` (optimality gap "
             f"below 100); 95% CIs by stratified bootstrap (seeds resampled with replacement within each dataset, "
