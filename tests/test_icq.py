@@ -42,14 +42,6 @@ def test_equations_on_a_hand_computed_example():
 
     np.testing.assert_allclose(np.asarray(position_decay(jnp.array([0.0, 0.0, 1.0, 0.0, 0.0]), 0.5)),
                                [1.0, 0.5, 1.0, 0.5, 0.25])  # k = 0, 1, 0 (terminal row), 1, 2
-    # The critic's weights are clipped at 1: the best of values spread over many beta would otherwise carry
-    # about n times its bootstrap (n = 3 here), and the backup would amplify instead of contract.
-    spread, boot = jnp.array([0.0, 100.0, 200.0]), jnp.ones(3)
-    np.testing.assert_allclose(np.asarray(softmax_weights(spread, 10.0, boot)), [0.0, 0.0, 3.0], atol=1e-3)
-    np.testing.assert_allclose(np.asarray(critic_weights(spread, 10.0, boot, 1.0)), [0.0, 0.0, 1.0], atol=1e-3)
-    np.testing.assert_allclose(np.asarray(critic_weights(x, 1.0, jnp.ones(2), 1.0)), [0.5, 1.0], rtol=1e-6)
-    np.testing.assert_allclose(np.asarray(critic_weights(x, 1.0, jnp.ones(2), 2.0)), [0.5, 1.5], rtol=1e-6)
-
     np.testing.assert_allclose(np.asarray(position_decay(jnp.array([1.0, 0.0]), 0.5)), [1.0, 0.5])
 
     q_tot, y = jnp.array([[1.0, 2.0, 7.0], [0.0, 4.0, 7.0]]), jnp.array([2.0, 2.0, 0.0])

@@ -520,8 +520,8 @@ def score_matrices(records: list[Record]) -> tuple[dict[str, np.ndarray], list[s
     most = max(len(v) for v in covered.values())
     kept = [c for c in columns if 2 * len(covered[c]) >= most]
 
-    def common(kept: list[str]) -> list[str]:
-        return [d for d in dataset_order(records) if all(d in covered[c] for c in kept)]
+    def common(chosen: list[str]) -> list[str]:
+        return [d for d in dataset_order(records) if all(d in covered[c] for c in chosen)]
 
     while len(kept) > 1 and len(common(kept)) < 2:
         kept.remove(min(kept, key=lambda c: len(covered[c])))
