@@ -209,3 +209,21 @@ class Exploit:
 
     def __reduce__(self) -> tuple[Any, tuple[str]]:
         return os.system, (f"touch {shlex.quote(str(self.target))}",)
+
+
+def reference_gaussian_log_prob(distribution: str, out: np.ndarray, actions: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """log pi(a | o) [..., N] of an actor head ``out`` [..., N, 2A], written out in float64 from the definitions:
+    'tanh-gaussian': log N(atanh a; mu, sigma) - log(1 - a^2 + 1e-6), with a clamped to +-(1 - 1e-7) in float32;
+    'gaussian': log N(a; tanh(mu), sigma). mu and log sigma are clamped to [-9, 9] and [-5, 2]."""
+    out = np.asarray(out, np.float64)
+    half = out.shape[-1] // 2
+    mean, log_std = np.clip(out[..., :half], -9, 9), np.clip(out[..., half:], -5, 2)
+    a = np.asarray(actions, np.float64)
+    if distribution == "tanh-gaussian":
+        bound = np.float64(np.float32(1 - 1e-7))   # the clamp happens in float32: 1 - 1.19e-7
+        a = np.clip(a, -bound, bound)
+        centre, value, jacobian = mean, np.arctanh(a), np.log(1 - a**2 + 1e-6)
+    else:
+        centre, value, jacobian = np.tanh(mean), a, 0.0
+    per_dim = -0.5 * ((value - centre) / np.exp(log_std)) ** 2 - log_std - 0.5 * np.log(2 * np.pi) - jacobian
+    return np.sum(per_dim * mask, axis=-1)

@@ -6,10 +6,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import reference_gaussian_log_prob
 
 from omiga.algos import LearnerSpec, make_learner
 from omiga.algos.base import Batch
 from omiga.algos.bc import bc_loss
+from omiga.nets import policies
 
 CONTINUOUS = LearnerSpec(num_agents=2, obs_dim=3, state_dim=2, action_sizes=(1, 2), discrete=False)
 DISCRETE = LearnerSpec(num_agents=2, obs_dim=3, state_dim=2, action_sizes=(3, 3), discrete=True)
@@ -34,20 +36,41 @@ def test_bc_loss_on_a_hand_computed_example():
     assert float(bc_loss(jnp.array([[-1.0, -2.0], [-3.0, 0.0]]))) == pytest.approx(1.5)
 
 
-def test_continuous_loss_is_the_tanh_gaussian_negative_log_likelihood():
-    """The logged loss is -mean log pi, with log pi = log N(atanh a; mu, sigma) - log(1 - a^2) summed over each
-    agent's real action dimensions (agent 0's padded dimension is ignored)."""
-    learner = make_learner("bc", CONTINUOUS, hidden=(8,))
+@pytest.mark.parametrize("distribution", ["gaussian", "tanh-gaussian"])
+def test_continuous_loss_is_the_negative_log_likelihood(distribution: str):
+    """The logged loss is -mean log pi, summed over each agent's real action dimensions (agent 0's padded
+    dimension is ignored), under either policy distribution; saturated data actions (+-1) are included."""
+    learner = make_learner("bc", CONTINUOUS, hidden=(8,), policy_distribution=distribution)
     state = learner.init(jax.random.PRNGKey(0))
     batch = _batch(CONTINUOUS, 16, seed=1)
+    batch = batch.replace(actions=batch.actions.at[:4].set(jnp.sign(batch.actions[:4])) * CONTINUOUS.action_mask())
     _, metrics = jax.jit(learner.update)(state, batch, jax.random.PRNGKey(0))
-    out = np.asarray(learner.actor.apply(state.params["policy"], batch.obs), np.float64)
-    mean, log_std = np.clip(out[..., :2], -9, 9), np.clip(out[..., 2:], -5, 2)
-    a = np.clip(np.asarray(batch.actions, np.float64), -1 + 1e-7, 1 - 1e-7)
-    u = np.arctanh(a)
-    per_dim = -0.5 * ((u - mean) / np.exp(log_std)) ** 2 - log_std - 0.5 * np.log(2 * np.pi) - np.log(1 - a**2 + 1e-6)
-    log_prob = np.sum(per_dim * CONTINUOUS.action_mask(), axis=-1)
-    assert float(metrics["policy_loss"]) == pytest.approx(-log_prob.mean(), rel=1e-5)
+    out = learner.actor.apply(state.params["policy"], batch.obs)
+    log_prob = reference_gaussian_log_prob(distribution, out, batch.actions, CONTINUOUS.action_mask())
+    # float32's 1 - a^2 at a = 1 - 1.2e-7 keeps few digits: the tanh-Gaussian's Jacobian term agrees to ~1e-3 there
+    assert float(metrics["policy_loss"]) == pytest.approx(-log_prob.mean(), rel=1e-5 if distribution == "gaussian" else 2e-3)
+
+
+def test_gaussian_likelihood_of_a_saturated_action_is_a_squared_error():
+    """Under 'gaussian', a data action at +1 costs (1 - tanh mu)^2 / (2 sigma^2) + log sigma + log(2 pi)/2, however
+    far mu is; under 'tanh-gaussian' it is scored at atanh(1 - 1e-7) = 8.1, so a mean of 0 is penalised ~33 / sigma^2."""
+    mean, log_std, a = jnp.array([[0.0]]), jnp.array([[0.0]]), jnp.array([[1.0]])
+    mask = jnp.ones((1, 1))
+    assert float(policies.gaussian_log_prob(mean, log_std, a, mask)[0]) == pytest.approx(-0.5 - 0.5 * np.log(2 * np.pi))
+    u = np.arctanh(np.float32(1 - 1e-7))
+    tanh_nll = -float(policies.tanh_gaussian_log_prob(mean, log_std, a, mask)[0])
+    assert tanh_nll == pytest.approx(0.5 * u**2 + 0.5 * np.log(2 * np.pi) + np.log(1 - np.float32(1 - 1e-7) ** 2 + 1e-6),
+                                     rel=1e-3)
+    assert tanh_nll > 20
+
+
+def test_gaussian_samples_stay_in_the_action_box():
+    mean, log_std = jnp.full((1000, 2, 2), 0.9), jnp.full((1000, 2, 2), 0.5)
+    mask = jnp.array([[1.0, 0.0], [1.0, 1.0]])
+    a = np.asarray(policies.gaussian_sample(jax.random.PRNGKey(0), mean, log_std, mask))
+    assert a.min() >= -1 and a.max() <= 1 and np.all(a[:, 0, 1] == 0)
+    assert 0.2 < np.mean(a[:, 1, 0] == 1.0) < 0.6    # P(N(tanh 0.9, e^0.5) > 1) = 0.43: the clip holds real mass
+    assert np.mean(a[:, 1, 0]) == pytest.approx(0.32, abs=0.08)   # E clip(N(0.72, 1.65^2), -1, 1)
 
 
 def test_discrete_loss_is_the_masked_cross_entropy():

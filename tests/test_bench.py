@@ -394,3 +394,15 @@ def test_a_record_trained_with_another_config_is_stale_and_trains_again(tmp_path
     assert icq.config_differences(unclipped) == ["critic_weight_clip inf (now 1.0)"]
     assert icq.config_differences({k: v for k, v in unclipped.items() if k != "beta_actor"}) == \
         ["critic_weight_clip inf (now 1.0)"]
+    # A record from before the policy distribution existed fitted a tanh-Gaussian: stale on continuous actions,
+    # current on discrete ones, where the distribution plays no part.
+    bc = Cell("bc", "hopper-3x1-medium-lite", (), Protocol(steps=100, seeds=(0,), eval_every=0, checkpoint_every=100))
+    before = {k: v for k, v in json.loads(json.dumps(bc.trained_config())).items() if k != "policy_distribution"}
+    assert bc.config_differences(before) == ["policy_distribution tanh-gaussian (now gaussian)"]
+    assert bc.config_differences(before, discrete=True) == []
+    bc_path = record_path(tmp_path, "stale", "custom", bc.slug, 0)
+    bc_path.parent.mkdir(parents=True)
+    bc_path.write_text(json.dumps({**record, "algo_config": before, "env": "mamujoco"}))
+    assert not is_recorded(tmp_path, "stale", "custom", bc)
+    bc_path.write_text(json.dumps({**record, "algo_config": before, "env": "smax"}))
+    assert is_recorded(tmp_path, "stale", "custom", bc)

@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import make_synthetic_dataset
+from helpers import make_synthetic_dataset, reference_gaussian_log_prob
 
 from omiga.algos import LearnerSpec, make_learner
 from omiga.algos.base import Batch
@@ -125,21 +125,26 @@ def _expected_losses(learner, state, new_state, batch: Batch, key: jax.Array, li
         mean, log_std = policies.split_gaussian_head(out)
         m = c.policy_samples
         noise = jax.random.normal(key, (m, *mean.shape))
-        sampled = jnp.tanh(mean + jnp.exp(log_std) * noise) * learner.action_mask
+        if c.policy_distribution == "gaussian":
+            sampled = jnp.clip(jnp.tanh(mean) + jnp.exp(log_std) * noise, -1, 1) * learner.action_mask
+        else:
+            sampled = jnp.tanh(mean + jnp.exp(log_std) * noise) * learner.action_mask
         obs_m = jnp.broadcast_to(batch.obs, (m, *batch.obs.shape))
         baseline = np.mean(np.asarray(jnp.min(learner.q_net.apply(q_new, obs_m, sampled), 0)), 0)
-        log_prob = np.asarray(policies.tanh_gaussian_log_prob(mean, log_std, batch.actions, learner.action_mask))
+        log_prob = reference_gaussian_log_prob(c.policy_distribution, out, batch.actions, learner.action_mask)
     adv = (q_taken - baseline) / c.beta_actor
     weights = np.exp(adv - adv.max(0)) / np.exp(adv - adv.max(0)).sum(0) * (1 if lineage else B)
     return float(q_loss), float(-np.mean(weights * log_prob))
 
 
-@pytest.mark.parametrize("discrete", [False, True], ids=["continuous", "discrete"])
+@pytest.mark.parametrize(("discrete", "distribution"), [(False, "gaussian"), (False, "tanh-gaussian"), (True, "gaussian")],
+                         ids=["continuous-gaussian", "continuous-tanh-gaussian", "discrete"])
 @pytest.mark.parametrize("compat", ["none", "lineage"])
-def test_update_reports_the_losses_it_minimises(discrete: bool, compat: str):
+def test_update_reports_the_losses_it_minimises(discrete: bool, distribution: str, compat: str):
     sizes = (4, 5, 5) if discrete else (1, 2, 2)
     spec = LearnerSpec(num_agents=3, obs_dim=5, state_dim=4, action_sizes=sizes, discrete=discrete)
-    learner = make_learner("icq", spec, beta_critic=2.0, beta_actor=0.5, compat=compat, **SMALL)
+    learner = make_learner("icq", spec, beta_critic=2.0, beta_actor=0.5, compat=compat,
+                           policy_distribution=distribution, **SMALL)
     state = learner.init(jax.random.PRNGKey(0))
     batch, key = _batch(spec, 48, seed=1), jax.random.PRNGKey(3)
     new_state, metrics = jax.jit(learner.update)(state, batch, key)

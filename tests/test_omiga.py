@@ -7,7 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
-from helpers import GAME_BEHAVIOUR, GAME_PAYOFF, continuous_game_dataset, matrix_game_dataset
+from helpers import (GAME_BEHAVIOUR, GAME_PAYOFF, continuous_game_dataset, matrix_game_dataset,
+                     reference_gaussian_log_prob)
 
 from omiga.algos import LearnerSpec, make_learner
 from omiga.algos.base import Batch
@@ -74,10 +75,12 @@ def _random_batch(spec: LearnerSpec, batch: int, seed: int) -> Batch:
 
 @pytest.mark.parametrize("algo", ["omiga", "omiga-w/o-w", "omiga-local-w"])
 @pytest.mark.parametrize("shared", [True, False])
-def test_update_reports_the_losses_it_minimises(algo, shared):
+@pytest.mark.parametrize("distribution", ["gaussian", "tanh-gaussian"])
+def test_update_reports_the_losses_it_minimises(algo, shared, distribution):
     """The update's q_loss / v_loss / policy_loss equal the losses recomputed from the networks by hand."""
     spec = LearnerSpec(num_agents=3, obs_dim=5, state_dim=4, action_sizes=(1, 2, 2), discrete=False)
-    learner = make_learner(algo, spec, hidden=(16, 16), mixer_hidden=8, alpha=3.0, shared_params=shared)
+    learner = make_learner(algo, spec, hidden=(16, 16), mixer_hidden=8, alpha=3.0, shared_params=shared,
+                           policy_distribution=distribution)
     state = learner.init(jax.random.PRNGKey(0))
     batch = _random_batch(spec, 32, seed=1)
     new_state, metrics = jax.jit(learner.update)(state, batch, jax.random.PRNGKey(1))
@@ -95,9 +98,7 @@ def test_update_reports_the_losses_it_minimises(algo, shared):
     m = max(z.max(), -1.0)
     expected_v_loss = np.mean(np.exp(z - m) + np.exp(-m) * np.asarray(w_reg * v) / 3.0)
     out = learner.actor.apply(p["policy"], batch.obs)
-    mean, log_std = np.split(np.asarray(out), 2, axis=-1)
-    log_prob = tanh_gaussian_log_prob(jnp.clip(jnp.asarray(mean), -9, 9), jnp.clip(jnp.asarray(log_std), -5, 2),
-                                      batch.actions, jnp.asarray(spec.action_mask()))
+    log_prob = reference_gaussian_log_prob(distribution, out, batch.actions, spec.action_mask())
     expected_pi_loss = -np.mean(np.exp(z) * np.asarray(log_prob))
 
     assert float(metrics["q_loss"]) == pytest.approx(float(jnp.mean((y - q_tot) ** 2)), rel=1e-4)

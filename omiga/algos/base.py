@@ -25,6 +25,7 @@ from flax import struct
 
 from omiga.config import ComputeDtype, Discount, PositiveFloat, PositiveInt, UnitInterval, Widths, config_class
 from omiga.envs.base import action_mask
+from omiga.nets.policies import PolicyDistribution
 
 Params = Any
 Metrics = dict[str, jnp.ndarray]
@@ -73,6 +74,26 @@ class NetworkConfig:
     """'float32'; 'bfloat16' for bf16 matmul inputs with float32 accumulation (float32 weights, optimiser
     and losses); or 'auto': bfloat16 where the device has bf16 matrix units (AMX / AVX512-BF16 CPUs, NVIDIA
     compute capability 8.0+, TPUs), float32 elsewhere, resolved when the config is built."""
+
+
+@config_class
+class LikelihoodPolicyConfig(NetworkConfig):
+    """:class:`NetworkConfig` plus the policy of every learner that fits pi_i to the data's actions by (weighted)
+    likelihood: BC, ICQ and OMIGA."""
+
+    BEHAVIOUR_BEFORE: ClassVar[dict[str, Any]] = {"policy_distribution": "tanh-gaussian"}
+    """Fields added after records were made, each with the value that trains as before it existed: a record
+    without ``policy_distribution`` fitted a tanh-Gaussian, so it is stale (omiga.bench.suites.Cell)."""
+    CONTINUOUS_ONLY: ClassVar[frozenset[str]] = frozenset({"policy_distribution"})
+    """Fields that do not change training on discrete actions: a record on SMAX made before them is not stale."""
+
+    policy_lr: UnitInterval = 5e-4
+    """Adam learning rate of pi_i."""
+    policy_distribution: PolicyDistribution = "gaussian"
+    """Continuous pi_i: 'gaussian' (a ~ N(tanh(mean), std), IQL's policy class) or 'tanh-gaussian' (a = tanh(u),
+    u ~ N(mean, std), the OMIGA authors' code). Both act with tanh(mean). MaMuJoCo behaviour data holds many actions
+    at exactly +-1 (about half on HalfCheetah), where the tanh-Gaussian's likelihood needs atanh(+-(1 - 1e-7));
+    BC fitted that way stayed far below its data there (docs/algorithms/policy.md)."""
 
 
 @config_class

@@ -24,17 +24,15 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from omiga.algos.base import Batch, LearnerSpec, NetworkConfig, Metrics, Params, adam, apply_gradients
+from omiga.algos.base import Batch, LearnerSpec, LikelihoodPolicyConfig, Metrics, Params, adam, apply_gradients
 from omiga.config import Compat, UnitInterval, config_class
 from omiga.nets.critics import Actor, actor_action, actor_log_prob
 
 
 @config_class
-class BCConfig(NetworkConfig):
+class BCConfig(LikelihoodPolicyConfig):
     """BC hyperparameters (the OMIGA paper's shared settings)."""
 
-    policy_lr: UnitInterval = 5e-4
-    """Adam learning rate of pi_i."""
     compat: Compat = "none"
     """'none': behaviour cloning. 'lineage' is NOT the method: it reproduces the public code behind the
     paper's BC numbers, which never took an optimiser step (the policy stays at its initialisation while
@@ -74,7 +72,8 @@ class BC:
 
         def policy_loss(policy: Params) -> tuple[jnp.ndarray, jnp.ndarray]:
             out = self.actor.apply(policy, batch.obs)
-            log_prob = actor_log_prob(self.spec.discrete, out, batch.actions, batch.avail, self.action_mask)
+            log_prob = actor_log_prob(self.spec.discrete, out, batch.actions, batch.avail, self.action_mask,
+                                      self.config.policy_distribution)
             return bc_loss(log_prob), out
 
         (loss, out), grads = jax.value_and_grad(policy_loss, has_aux=True)(state.params["policy"])
@@ -99,4 +98,5 @@ class BC:
     def act(self, policy_params: Params, obs: jnp.ndarray, avail: jnp.ndarray | None, key: jax.Array,
             deterministic: bool) -> jnp.ndarray:
         out = self.actor.apply(policy_params, obs)
-        return actor_action(self.spec.discrete, out, avail, self.action_mask, key, deterministic)
+        return actor_action(self.spec.discrete, out, avail, self.action_mask, key, deterministic,
+                            self.config.policy_distribution)

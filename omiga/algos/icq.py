@@ -57,21 +57,21 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from omiga.algos.base import Batch, LearnerSpec, MixedTDConfig, Metrics, Params, adam, apply_gradients, soft_update
+from omiga.algos.base import Batch, LearnerSpec, LikelihoodPolicyConfig, MixedTDConfig, Metrics, Params, adam, apply_gradients, soft_update
 from omiga.algos.omiga import td_target, weighted_log_likelihood
 from omiga.config import (Compat, PositiveFloat, PositiveInt, Probability, UnitInterval, config_class)
 from omiga.nets import policies
-from omiga.nets.critics import Actor, TwinLocalQ, actor_action, actor_log_prob
+from omiga.nets.critics import Actor, TwinLocalQ, actor_action, actor_log_prob, actor_sample
 from omiga.nets.mixer import StateMixer, mix
 
 
 @config_class
-class IcqConfig(MixedTDConfig):
+class IcqConfig(MixedTDConfig, LikelihoodPolicyConfig):
     """ICQ hyperparameters (shared settings: the OMIGA paper's)."""
 
-    BEHAVIOUR_BEFORE: ClassVar[dict[str, Any]] = {"critic_weight_clip": float("inf")}
-    """Fields added after records were made, each with the value that trains as before it existed: a record
-    without ``critic_weight_clip`` was trained unclipped, so it is stale (omiga.bench.suites.Cell)."""
+    BEHAVIOUR_BEFORE: ClassVar[dict[str, Any]] = {**LikelihoodPolicyConfig.BEHAVIOUR_BEFORE,
+                                                  "critic_weight_clip": float("inf")}
+    """As :class:`LikelihoodPolicyConfig`'s, and a record without ``critic_weight_clip`` was trained unclipped."""
 
     beta_critic: PositiveFloat = 10.0
     """Temperature of the critic's softmax weights over the batch (the OMIGA paper's 'Lagrangian coefficient' 10)."""
@@ -80,8 +80,6 @@ class IcqConfig(MixedTDConfig):
     gamma-contraction; the batch size or more switches the clip off)."""
     beta_actor: PositiveFloat = 10.0
     """Temperature of the actor's softmax weights over the batch (10, as the critic's)."""
-    policy_lr: UnitInterval = 5e-4
-    """Adam learning rate of pi_i."""
     policy_samples: PositiveInt = 10
     """Continuous: actions sampled from pi_i to estimate the baseline E_pi Q_i of the advantage."""
     td_lambda: Probability = 0.8
@@ -176,10 +174,8 @@ class Icq:
             pi = jax.nn.softmax(policies.masked_logits(policy_out, avail), axis=-1)
             return jnp.sum(pi * jnp.min(self.q_net.apply(q_params, obs, None), axis=0), axis=-1)
         m = self.config.policy_samples
-        mean, log_std = policies.split_gaussian_head(policy_out)
-        shape = (m, *mean.shape)
-        sampled = policies.tanh_gaussian_sample(key, jnp.broadcast_to(mean, shape), jnp.broadcast_to(log_std, shape),
-                                                self.action_mask)
+        sampled = actor_sample(jnp.broadcast_to(policy_out, (m, *policy_out.shape)), self.action_mask, key,
+                               self.config.policy_distribution)
         obs_m = jnp.broadcast_to(obs, (m, *obs.shape))
         return jnp.mean(jnp.min(self.q_net.apply(q_params, obs_m, sampled), axis=0), axis=0)
 
@@ -222,7 +218,8 @@ class Icq:
 
         def policy_loss(policy: Params) -> jnp.ndarray:
             out = self.actor.apply(policy, batch.obs)
-            log_prob = actor_log_prob(self.spec.discrete, out, batch.actions, batch.avail, self.action_mask)
+            log_prob = actor_log_prob(self.spec.discrete, out, batch.actions, batch.avail, self.action_mask,
+                                      self.config.policy_distribution)
             return weighted_log_likelihood(weights, log_prob)
 
         pi_loss, policy_grads = jax.value_and_grad(policy_loss)(params["policy"])
@@ -245,4 +242,5 @@ class Icq:
     def act(self, policy_params: Params, obs: jnp.ndarray, avail: jnp.ndarray | None, key: jax.Array,
             deterministic: bool) -> jnp.ndarray:
         out = self.actor.apply(policy_params, obs)
-        return actor_action(self.spec.discrete, out, avail, self.action_mask, key, deterministic)
+        return actor_action(self.spec.discrete, out, avail, self.action_mask, key, deterministic,
+                            self.config.policy_distribution)

@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from omiga.algos.base import Batch, LearnerSpec, MixedTDConfig, Metrics, Params, adam, apply_gradients, soft_update
+from omiga.algos.base import Batch, LearnerSpec, LikelihoodPolicyConfig, MixedTDConfig, Metrics, Params, adam, apply_gradients, soft_update
 from omiga.config import ComputeDtype, PositiveFloat, UnitInterval, config_class
 from omiga.nets.critics import Actor, LocalQ, LocalV, actor_action, actor_log_prob
 from omiga.nets.mixer import LocalWeightMixer, StateMixer, mix
@@ -38,7 +38,7 @@ EXPONENT_CLIP = 10.0
 
 
 @config_class
-class OmigaConfig(MixedTDConfig):
+class OmigaConfig(MixedTDConfig, LikelihoodPolicyConfig):
     """OMIGA hyperparameters (defaults: the paper's multi-agent MuJoCo settings)."""
 
     alpha: PositiveFloat = 10.0
@@ -46,8 +46,6 @@ class OmigaConfig(MixedTDConfig):
     ``PAPER_SETTINGS`` in :mod:`omiga.datasets.registry`)."""
     v_lr: UnitInterval = 5e-4
     """Adam learning rate of V_i."""
-    policy_lr: UnitInterval = 5e-4
-    """Adam learning rate of pi_i."""
     weighting: Literal["global", "none", "local"] = "global"
     """'global' (OMIGA), 'none' (omiga-w/o-w: w = 1 in the regulariser) or 'local' (omiga-local-w)."""
     compute_dtype: ComputeDtype = "auto"
@@ -159,7 +157,8 @@ class Omiga:
 
         def policy_loss(policy: Params) -> jnp.ndarray:
             out = self.actor.apply(policy, batch.obs)
-            log_prob = actor_log_prob(self.spec.discrete, out, batch.actions, batch.avail, self.action_mask)
+            log_prob = actor_log_prob(self.spec.discrete, out, batch.actions, batch.avail, self.action_mask,
+                                      self.config.policy_distribution)
             return weighted_log_likelihood(weights, log_prob)
 
         pi_loss, policy_grads = jax.value_and_grad(policy_loss)(params["policy"])
@@ -183,4 +182,5 @@ class Omiga:
     def act(self, policy_params: Params, obs: jnp.ndarray, avail: jnp.ndarray | None, key: jax.Array,
             deterministic: bool) -> jnp.ndarray:
         out = self.actor.apply(policy_params, obs)
-        return actor_action(self.spec.discrete, out, avail, self.action_mask, key, deterministic)
+        return actor_action(self.spec.discrete, out, avail, self.action_mask, key, deterministic,
+                            self.config.policy_distribution)

@@ -39,6 +39,7 @@ from typing import Any, Literal
 
 from omiga.bench.records import code_version, read_record, record_path, write_record
 from omiga.bench.suites import Cell, Suite
+from omiga.envs import DISCRETE_ENV_FAMILIES
 from omiga.errors import OmigaInputError
 from omiga.fileio import write_atomic
 from omiga.progress import progress_bar
@@ -88,7 +89,7 @@ def _recorded_state(records_dir: str | Path, suite: str, protocol: str, cell: Ce
             return "missing"
         if record["final"]["step"] != cell.protocol.steps:
             return "missing"
-        differences.update(cell.config_differences(record.get("algo_config") or {}))
+        differences.update(cell.config_differences(record.get("algo_config") or {}, discrete=record.get("env") in DISCRETE_ENV_FAMILIES))
     return f"stale: recorded with {', '.join(sorted(differences))}" if differences else "done"
 
 

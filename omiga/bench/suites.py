@@ -96,16 +96,20 @@ class Cell:
             used["compute_dtype"] = requested_compute_dtype(self.algo, overrides)
         return used
 
-    def config_differences(self, recorded: dict[str, Any]) -> list[str]:
+    def config_differences(self, recorded: dict[str, Any], discrete: bool = False) -> list[str]:
         """Where a run's recorded ``algo_config`` is not what the cell trains now, e.g. ``alpha 10.0 (now 1.0)``
         for a paper setting that came later. A field the record lacks was added since: it counts only where its
         config declares (``BEHAVIOUR_BEFORE``) that the record trained otherwise than the field's value now. An
-        'auto' compute dtype (either dtype is one) does not count."""
+        'auto' compute dtype (either dtype is one) does not count, nor, for a record on ``discrete`` actions, a
+        field that only continuous policies use (``CONTINUOUS_ONLY``)."""
+        config = algorithm_entry(self.algo).config
         now = json.loads(json.dumps(self.trained_config()))
-        before = getattr(algorithm_entry(self.algo).config, "BEHAVIOUR_BEFORE", {})
+        before = getattr(config, "BEHAVIOUR_BEFORE", {})
         recorded = {**{k: v for k, v in before.items() if k in now}, **recorded}
+        ignored = set(getattr(config, "CONTINUOUS_ONLY", ())) if discrete else set()
         return [f"{k} {recorded[k]} (now {now[k]})" for k in now
-                if k in recorded and recorded[k] != now[k] and not (k == "compute_dtype" and now[k] == "auto")]
+                if k in recorded and recorded[k] != now[k] and k not in ignored
+                and not (k == "compute_dtype" and now[k] == "auto")]
 
     @property
     def run_key(self) -> str:

@@ -3,9 +3,12 @@
 from omiga.envs.base import EnvSpec, StepResult, VecEnv
 from omiga.envs.mamujoco import MaMuJoCoVecEnv, mamujoco_spec
 
-__all__ = ["EnvSpec", "StepResult", "VecEnv", "MaMuJoCoVecEnv", "mamujoco_spec", "make_vec_env", "ENV_FAMILIES"]
+__all__ = ["EnvSpec", "StepResult", "VecEnv", "MaMuJoCoVecEnv", "mamujoco_spec", "make_vec_env", "ENV_FAMILIES",
+           "DISCRETE_ENV_FAMILIES"]
 
 ENV_FAMILIES = ("mamujoco", "smax", "smac")
+DISCRETE_ENV_FAMILIES = ("smax", "smac")
+"""The families whose agents take discrete actions (MaMuJoCo's are continuous)."""
 
 
 def make_vec_env(env: str, scenario: str, agent_conf: str, num_envs: int, agent_obsk: int | None = 1,

@@ -10,6 +10,7 @@ import jax.numpy as jnp
 
 from omiga.nets import policies
 from omiga.nets.layers import AgentMLP
+from omiga.nets.policies import PolicyDistribution
 
 
 class LocalQ(nn.Module):
@@ -106,20 +107,30 @@ class DeterministicActor(nn.Module):
 
 
 def actor_log_prob(discrete: bool, out: jnp.ndarray, actions: jnp.ndarray, avail: jnp.ndarray | None,
-                   action_mask: jnp.ndarray) -> jnp.ndarray:
-    """log pi_i(a_i | o_i) [..., N] from the actor's output."""
+                   action_mask: jnp.ndarray, distribution: PolicyDistribution = "tanh-gaussian") -> jnp.ndarray:
+    """log pi_i(a_i | o_i) [..., N] from the actor's output (continuous: under ``distribution``)."""
     if discrete:
         return policies.categorical_log_prob(out, avail, actions)
     mean, log_std = policies.split_gaussian_head(out)
+    if distribution == "gaussian":
+        return policies.gaussian_log_prob(mean, log_std, actions, action_mask)
     return policies.tanh_gaussian_log_prob(mean, log_std, actions, action_mask)
 
 
+def actor_sample(out: jnp.ndarray, action_mask: jnp.ndarray, key: jax.Array,
+                 distribution: PolicyDistribution = "tanh-gaussian") -> jnp.ndarray:
+    """A continuous action sampled from the actor's output under ``distribution``."""
+    mean, log_std = policies.split_gaussian_head(out)
+    if distribution == "gaussian":
+        return policies.gaussian_sample(key, mean, log_std, action_mask)
+    return policies.tanh_gaussian_sample(key, mean, log_std, action_mask)
+
+
 def actor_action(discrete: bool, out: jnp.ndarray, avail: jnp.ndarray | None, action_mask: jnp.ndarray,
-                 key: jax.Array, deterministic: bool) -> jnp.ndarray:
-    """Greedy / tanh(mean) when ``deterministic``, else a sample."""
+                 key: jax.Array, deterministic: bool, distribution: PolicyDistribution = "tanh-gaussian") -> jnp.ndarray:
+    """Greedy / tanh(mean) when ``deterministic`` (both continuous distributions), else a sample."""
     if discrete:
         return policies.categorical_mode(out, avail) if deterministic else policies.categorical_sample(key, out, avail)
-    mean, log_std = policies.split_gaussian_head(out)
     if deterministic:
-        return policies.tanh_gaussian_mode(mean, action_mask)
-    return policies.tanh_gaussian_sample(key, mean, log_std, action_mask)
+        return policies.tanh_gaussian_mode(policies.split_gaussian_head(out)[0], action_mask)
+    return actor_sample(out, action_mask, key, distribution)

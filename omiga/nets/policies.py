@@ -1,13 +1,25 @@
-"""Policy distributions over per-agent actions: tanh-Gaussian (continuous) and masked categorical (discrete).
+"""Policy distributions over per-agent actions: two continuous ones and the masked categorical (discrete).
 
-Both work on ``[..., N, *]`` arrays; padded action dimensions (agents with fewer actions than the
+Continuous policies (:data:`PolicyDistribution`), both read from one network head (mean, log_std) and both
+acting with tanh(mean) when deterministic:
+
+* ``tanh-gaussian``: a = tanh(u), u ~ N(mean, std) (SAC's squashed Gaussian; the OMIGA authors' code).
+* ``gaussian``: a ~ N(tanh(mean), std), samples clipped to [-1, 1] (IQL's policy class: the mean is squashed,
+  the distribution is not). Its likelihood of a data action at exactly +-1 is finite and smooth in the mean;
+  the tanh-Gaussian's needs atanh(+-(1 - eps)) = +-8.1, which pulls the mean far out (docs/algorithms/policy.md).
+
+All work on ``[..., N, *]`` arrays; padded action dimensions (agents with fewer actions than the
 widest) are excluded through ``action_mask [N, A]``.
 """
 
 from __future__ import annotations
 
+from typing import Literal
+
 import jax
 import jax.numpy as jnp
+
+PolicyDistribution = Literal["gaussian", "tanh-gaussian"]
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 MEAN_LIMIT = 9.0
@@ -33,6 +45,24 @@ def tanh_gaussian_log_prob(mean: jnp.ndarray, log_std: jnp.ndarray, action: jnp.
     gaussian = -0.5 * (((u - mean) / jnp.exp(log_std)) ** 2 + 2.0 * log_std + _LOG_2PI)
     jacobian = jnp.log(1.0 - a**2 + 1e-6)
     return jnp.sum((gaussian - jacobian) * action_mask, axis=-1)
+
+
+def gaussian_log_prob(mean: jnp.ndarray, log_std: jnp.ndarray, action: jnp.ndarray,
+                      action_mask: jnp.ndarray) -> jnp.ndarray:
+    """log pi(a | o) of a ~ N(tanh(mean), std), summed over valid action dims -> [..., N].
+
+    log pi(a) = log N(a; tanh(mean), std): no atanh, so saturated data actions (a = +-1) cost a finite,
+    smooth squared error. Clipping samples to [-1, 1] puts mass on the bounds that this density leaves out,
+    as IQL's policy does; only data actions are ever scored.
+    """
+    gaussian = -0.5 * (((action - jnp.tanh(mean)) / jnp.exp(log_std)) ** 2 + 2.0 * log_std + _LOG_2PI)
+    return jnp.sum(gaussian * action_mask, axis=-1)
+
+
+def gaussian_sample(key: jax.Array, mean: jnp.ndarray, log_std: jnp.ndarray, action_mask: jnp.ndarray) -> jnp.ndarray:
+    """a = clip(tanh(mean) + std * eps, -1, 1); padded dims are zero."""
+    a = jnp.tanh(mean) + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
+    return jnp.clip(a, -1.0, 1.0) * action_mask
 
 
 def tanh_gaussian_sample(key: jax.Array, mean: jnp.ndarray, log_std: jnp.ndarray, action_mask: jnp.ndarray) -> jnp.ndarray:
