@@ -26,7 +26,7 @@ SEEDS = (0, 1, 2)
 MUJOCO = {"hopper-3x1-expert-lite": ("hopper-3x1", "expert", 900.0), "hopper-3x1-medium-lite": ("hopper-3x1", "medium", 600.0),
           "ant-2x4-expert-lite": ("ant-2x4", "expert", 2000.0), "ant-2x4-medium-lite": ("ant-2x4", "medium", 1400.0)}
 SMAX = {"smax-6h_vs_8z-good-lite": ("smax-6h_vs_8z", "good", 15.0), "smax-6h_vs_8z-poor-lite": ("smax-6h_vs_8z", "poor", 8.0)}
-OFFSET = {"bc": 0.0, "icq": 50.0, "omiga": 120.0, "omiga-w/o-w": 60.0, "omiga-local-w": 90.0}
+OFFSET = {"bc": 0.0, "icq": 50.0, "omiga": 120.0, "omiga-w/o-w": 60.0, "omiga-local-w": 90.0, "omar": 30.0}
 
 
 def final_return(dataset: str, algo: str, seed: int, shift: float = 0.0) -> float:
@@ -399,11 +399,28 @@ def test_the_protocol_names_the_matmul_dtype_each_column_used():
         return {**make_record("table1-mujoco", "hopper-3x1-medium-lite", algo, seed), "algo_config": {"compute_dtype": dtype}}
 
     uniform = report.prepare([run("omiga", s, "float32") for s in SEEDS])
-    assert report.protocol_text(uniform).endswith("Matmuls in float32 in every run.")
+    assert "Matmuls in float32 in every run." in report.protocol_text(uniform)
     mixed = report.prepare([run("omiga", 0, "float32"), run("omiga", 1, "bfloat16"), run("omiga", 2, "bfloat16"),
                             run("bc", 0, "float32")])
     text = report.protocol_text(mixed)
     assert "- omiga: bfloat16 (2), float32 (1)" in text and "- bc: float32 (1)" in text
+
+
+def test_the_protocol_names_the_policy_distribution_each_column_fitted():
+    """A record without ``policy_distribution`` fitted a tanh-Gaussian (BEHAVIOUR_BEFORE); SMAX runs and algorithms
+    without the field (OMAR) have none to name."""
+    def run(algo: str, seed: int, config: dict[str, Any], dataset: str = "hopper-3x1-medium-lite") -> dict[str, Any]:
+        return {**make_record("table1-mujoco", dataset, algo, seed), "algo_config": config}
+
+    mixed = report.prepare([run("omiga", 0, {}), run("omiga", 1, {"policy_distribution": "gaussian"}),
+                            run("bc", 0, {"policy_distribution": "gaussian"}), run("omar", 0, {}),
+                            run("bc", 1, {}, dataset="smax-6h_vs_8z-good-lite")])
+    text = report.policy_text(mixed)
+    assert "- omiga: gaussian (1), tanh-gaussian (1)" in text and "- bc: gaussian (1)" in text
+    assert "omar" not in text
+    uniform = report.prepare([run("bc", s, {"policy_distribution": "gaussian"}) for s in SEEDS] + [run("omar", 0, {})])
+    assert report.policy_text(uniform) == "Continuous policies: gaussian in every run that has one."
+    assert report.policy_text(report.prepare([run("omar", 0, {})])) == ""
 
 
 def test_the_report_says_which_cells_trained_with_the_papers_setting_for_their_dataset():

@@ -4,8 +4,9 @@ Each agent's policy pi_i(a_i | o_i) maximises the likelihood of the data's actio
 
     L_pi = -E_D[ mean_i log pi_i(a_i | o_i) ]
 
-Continuous: pi_i is a tanh-Gaussian, log pi(a) = log N(atanh(a); mu, sigma) - sum_d log(1 - a_d^2) over
-the agent's real action dimensions (the change of variables through tanh). Discrete: a categorical over
+Continuous: pi_i is by default a Gaussian around a squashed mean, log pi(a) = sum_d log N(a_d; tanh(mu_d), sigma_d)
+over the agent's real action dimensions (IQL's policy class); ``policy_distribution='tanh-gaussian'`` fits a = tanh(u),
+log pi(a) = log N(atanh(a); mu, sigma) - sum_d log(1 - a_d^2), instead (docs/algorithms/policy.md). Discrete: a categorical over
 the available actions (masked cross-entropy). Evaluation acts with tanh(mean) / the most likely available
 action. No value functions, no targets.
 

@@ -15,6 +15,8 @@ Each gradient step minimises three in-sample losses (the paper's Algorithm 1):
 3. policies (advantage-weighted regression, eq. :func:`policy_weights`, :func:`weighted_log_likelihood`)
        L_pi = -E_D[ exp(w_i (Q_i - V_i) / alpha) log pi_i(a_i | o_i) ]   with the weights held fixed.
 
+Continuous pi_i is by default IQL's Gaussian, a ~ N(tanh(mean), std) (``policy_distribution``; the authors' code
+fitted a tanh-Gaussian, which fails on data with many actions at exactly +-1: docs/algorithms/policy.md).
 Targets for Q, V and the mixer follow by Polyak averaging (tau). Ablations (``weighting``):
 ``"global"`` (OMIGA), ``"none"`` (``omiga-w/o-w``: w = 1 in the V objective and the policy weight; the
 mixer still decomposes Q_tot for the TD loss) and ``"local"`` (``omiga-local-w``: w_i from o_i only).

@@ -247,7 +247,7 @@ def protocol_text(records: list[Record]) -> str:
     lines = {key: f"{key[0]:,} gradient steps (step of the final evaluation), {key[1]} seed{'s' if key[1] > 1 else ''} "
                   f"per cell, {key[2]} evaluation episodes per seed" for key in sorted(setups)}
     protocol = ", ".join(sorted({r["protocol"] for r in records}))
-    dtypes = dtype_text(records)
+    dtypes = "\n\n".join(text for text in (dtype_text(records), policy_text(records)) if text)
     if len(lines) == 1:
         return f"Protocol `{protocol}`: {next(iter(lines.values()))}." + (f" {dtypes}" if dtypes else "")
     order = dataset_order(records)
@@ -260,16 +260,41 @@ def dtype_text(records: list[Record]) -> str:
     """The matmul dtype each column's runs trained with (their config's compute_dtype as resolved), or '' where
     no record states one: a column's label names it only where the suite sets it, while 'auto' is bfloat16 on
     some machines and float32 on others."""
+    return _per_column_text(records, lambda r: (r.get("algo_config") or {}).get("compute_dtype"),
+                            "Matmuls in {} in every run.", "Matmul dtype per column (runs)")
+
+
+def policy_text(records: list[Record]) -> str:
+    """The continuous policy distribution each column's runs fitted (``policy_distribution``; a record from before
+    the field existed fitted what its config's ``BEHAVIOUR_BEFORE`` says), or '' where no run has one: SMAX runs
+    and algorithms without the field."""
+    from omiga.algos import algorithm_entry
+    from omiga.envs import DISCRETE_ENV_FAMILIES
+
+    def distribution(r: Record) -> str | None:
+        config = algorithm_entry(r["algo"]).config
+        if r.get("env") in DISCRETE_ENV_FAMILIES or "policy_distribution" not in config.__dataclass_fields__:
+            return None
+        before = getattr(config, "BEHAVIOUR_BEFORE", {}).get("policy_distribution")
+        return (r.get("algo_config") or {}).get("policy_distribution", before)
+
+    return _per_column_text(records, distribution, "Continuous policies: {} in every run that has one.",
+                            "Continuous policy distribution per column (runs; `policy_distribution`, docs/algorithms/policy.md)")
+
+
+def _per_column_text(records: list[Record], value_of: Callable[[Record], str | None], same: str, header: str) -> str:
+    """One line ``same`` when every record's value is the same, else ``header`` and the counts per column;
+    '' when no record has a value."""
     used: dict[str, Counter[str]] = defaultdict(Counter)
     for r in records:
-        dtype = (r.get("algo_config") or {}).get("compute_dtype")
-        if dtype is not None:
-            used[r["column"]][dtype] += 1
-    kinds = {dtype for counts in used.values() for dtype in counts}
+        value = value_of(r)
+        if value is not None:
+            used[r["column"]][value] += 1
+    kinds = {value for counts in used.values() for value in counts}
     if len(kinds) <= 1:
-        return f"Matmuls in {kinds.pop()} in every run." if kinds else ""
-    return "Matmul dtype per column (runs):\n\n" + "\n".join(
-        f"- {column}: " + ", ".join(f"{dtype} ({n})" for dtype, n in sorted(counts.items())) for column, counts in used.items())
+        return same.format(kinds.pop()) if kinds else ""
+    return f"{header}:\n\n" + "\n".join(
+        f"- {column}: " + ", ".join(f"{value} ({n})" for value, n in sorted(counts.items())) for column, counts in used.items())
 
 
 def settings_text(records: list[Record]) -> str:

@@ -239,6 +239,7 @@ PRECISION_REDUCED = Protocol(steps=200_000, seeds=(0, 1, 2), eval_every=20_000, 
 """``precision``'s reduced protocol: long enough for OMIGA's returns on the full medium and medium-replay
 datasets to level off (hopper-3x1-medium reaches its data's return by 50k steps), short enough that the
 comparison decides the default compute dtype before the 1e6-step depth cells of ``table1-mujoco`` train."""
+POLICY_OVERRIDES = ({"policy_distribution": "tanh-gaussian"}, {"policy_distribution": "gaussian"})
 ALPHAS = (0.5, 1.0, 2.0, 10.0, 50.0)
 """The alpha suite's grid: around the paper's two settings, 10 (its default) and 1 (on HalfCheetah-medium)."""
 
@@ -281,6 +282,13 @@ def named_suites() -> dict[str, Suite]:
             "200k steps instead of 1e6, 3 seeds instead of 5, evaluated every 20k (one core trains the 6 float32 "
             "cells in about 9 hours, the bfloat16 ones in about 4; at 1e6 steps the float32 half alone would take "
             "about 45)"),
+        Suite("policy", "tanh-Gaussian vs Gaussian policies (policy_distribution): BC and OMIGA on the medium datasets", {
+            "full": (Group(("bc", "omiga"), _datasets(MUJOCO_TASKS, ("medium",), lite=False), FULL,
+                           overrides=POLICY_OVERRIDES),),
+            "reduced": (Group(("bc", "omiga"), _datasets(MUJOCO_TASKS, ("medium",), lite=True),
+                              Protocol(steps=10_000, seeds=(0, 1, 2), eval_every=5000, checkpoint_every=5000),
+                              overrides=POLICY_OVERRIDES),)},
+            "the 3 lite medium datasets, 10k steps instead of 1e6, 3 seeds instead of 5, evaluated every 5k"),
         Suite("baselines", "Every algorithm on one dataset of each kind the baselines were first compared on "
                            "(docs/algorithms/README.md; docs/smax.md for the SMAX rows)", {
             "full": (Group(mujoco_algos, BASELINE_DATASETS["full"], FULL),),
