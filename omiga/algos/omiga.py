@@ -54,7 +54,8 @@ class OmigaConfig(MixedTDConfig, LikelihoodPolicyConfig):
     """As :class:`NetworkConfig`'s, but 'auto' by default: bfloat16 matmuls where the device has bf16 matrix
     units, float32 elsewhere. The ``precision`` suite found bfloat16 OMIGA's final returns within seed noise of
     float32's (Welch p >= 0.39, 200k steps x 3 seeds) on all six of its datasets, at 1.7-2.8x
-    float32's it/s on an AMX CPU (results/report/README.md)."""
+    float32's it/s on an AMX CPU (results/report/README.md; trained with tanh-Gaussian policies, before the
+    Gaussian became the default)."""
 
 
 class OmigaState(struct.PyTreeNode):
