@@ -26,7 +26,7 @@ import optax
 from flax import struct
 
 from omiga.algos.base import Batch, LearnerSpec, LikelihoodPolicyConfig, Metrics, Params, adam, apply_gradients
-from omiga.config import Compat, UnitInterval, config_class
+from omiga.config import Compat, config_class
 from omiga.nets.critics import Actor, actor_action, actor_log_prob
 
 

@@ -59,7 +59,7 @@ from flax import struct
 
 from omiga.algos.base import Batch, LearnerSpec, LikelihoodPolicyConfig, MixedTDConfig, Metrics, Params, adam, apply_gradients, soft_update
 from omiga.algos.omiga import td_target, weighted_log_likelihood
-from omiga.config import (Compat, PositiveFloat, PositiveInt, Probability, UnitInterval, config_class)
+from omiga.config import Compat, PositiveFloat, PositiveInt, Probability, config_class
 from omiga.nets import policies
 from omiga.nets.critics import Actor, TwinLocalQ, actor_action, actor_log_prob, actor_sample
 from omiga.nets.mixer import StateMixer, mix
