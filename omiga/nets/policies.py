@@ -6,7 +6,7 @@ acting with tanh(mean) when deterministic:
 * ``tanh-gaussian``: a = tanh(u), u ~ N(mean, std) (SAC's squashed Gaussian; the OMIGA authors' code).
 * ``gaussian``: a ~ N(tanh(mean), std), samples clipped to [-1, 1] (IQL's policy class: the mean is squashed,
   the distribution is not). Its likelihood of a data action at exactly +-1 is finite and smooth in the mean;
-  the tanh-Gaussian's needs atanh(+-(1 - eps)) = +-8.1, which pulls the mean far out (docs/algorithms/policy.md).
+  the tanh-Gaussian's needs atanh(+-(1 - 1e-7)) = +-8.3 in float32, which pulls the mean far out (docs/algorithms/policy.md).
 
 All work on ``[..., N, *]`` arrays; padded action dimensions (agents with fewer actions than the
 widest) are excluded through ``action_mask [N, A]``.
