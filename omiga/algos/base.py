@@ -96,6 +96,14 @@ class LikelihoodPolicyConfig(NetworkConfig):
     BC fitted that way stayed far below its data there (docs/algorithms/policy.md)."""
 
 
+def recorded_config(config: type, recorded: dict[str, Any], discrete: bool) -> dict[str, Any]:
+    """The config a run trained with, from its record's ``algo_config``: a field the record lacks takes the value
+    its ``config`` class declares it trained with before the field existed (``BEHAVIOUR_BEFORE``); on ``discrete``
+    actions the fields that only continuous policies use (``CONTINUOUS_ONLY``) are left out."""
+    filled = {**getattr(config, "BEHAVIOUR_BEFORE", {}), **recorded}
+    return {k: v for k, v in filled.items() if not (discrete and k in getattr(config, "CONTINUOUS_ONLY", ()))}
+
+
 @config_class
 class TDConfig(NetworkConfig):
     """:class:`NetworkConfig` plus what every learner with a TD-trained critic shares."""

@@ -269,14 +269,15 @@ def policy_text(records: list[Record]) -> str:
     the field existed fitted what its config's ``BEHAVIOUR_BEFORE`` says), or '' where no run has one: SMAX runs
     and algorithms without the field."""
     from omiga.algos import algorithm_entry
+    from omiga.algos.base import recorded_config
     from omiga.envs import DISCRETE_ENV_FAMILIES
 
     def distribution(r: Record) -> str | None:
         config = algorithm_entry(r["algo"]).config
-        if r.get("env") in DISCRETE_ENV_FAMILIES or "policy_distribution" not in config.__dataclass_fields__:
+        if "policy_distribution" not in config.__dataclass_fields__:
             return None
-        before = getattr(config, "BEHAVIOUR_BEFORE", {}).get("policy_distribution")
-        return (r.get("algo_config") or {}).get("policy_distribution", before)
+        trained = recorded_config(config, r.get("algo_config") or {}, r.get("env") in DISCRETE_ENV_FAMILIES)
+        return trained.get("policy_distribution")
 
     return _per_column_text(records, distribution, "Continuous policies: {} in every run that has one.",
                             "Continuous policy distribution per column (runs; `policy_distribution`, docs/algorithms/policy.md)")

@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from omiga.algos import ALGORITHMS, ALIASES, algorithm_entry, make_config, requested_compute_dtype
+from omiga.algos.base import recorded_config
 from omiga.config import NonNegativeInt, PositiveInt, Seeds, config_class
 from omiga.errors import OmigaInputError
 
@@ -102,14 +103,10 @@ class Cell:
         config declares (``BEHAVIOUR_BEFORE``) that the record trained otherwise than the field's value now. An
         'auto' compute dtype (either dtype is one) does not count, nor, for a record on ``discrete`` actions, a
         field that only continuous policies use (``CONTINUOUS_ONLY``)."""
-        config = algorithm_entry(self.algo).config
         now = json.loads(json.dumps(self.trained_config()))
-        before = getattr(config, "BEHAVIOUR_BEFORE", {})
-        recorded = {**{k: v for k, v in before.items() if k in now}, **recorded}
-        ignored = set(getattr(config, "CONTINUOUS_ONLY", ())) if discrete else set()
+        recorded = recorded_config(algorithm_entry(self.algo).config, recorded, discrete)
         return [f"{k} {recorded[k]} (now {now[k]})" for k in now
-                if k in recorded and recorded[k] != now[k] and k not in ignored
-                and not (k == "compute_dtype" and now[k] == "auto")]
+                if k in recorded and recorded[k] != now[k] and not (k == "compute_dtype" and now[k] == "auto")]
 
     @property
     def run_key(self) -> str:
