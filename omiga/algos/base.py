@@ -25,6 +25,7 @@ from flax import struct
 
 from omiga.config import ComputeDtype, Discount, PositiveFloat, PositiveInt, UnitInterval, Widths, config_class
 from omiga.envs.base import action_mask
+from omiga.nets.critics import actor_action
 from omiga.nets.policies import PolicyDistribution
 
 Params = Any
@@ -94,6 +95,26 @@ class LikelihoodPolicyConfig(NetworkConfig):
     u ~ N(mean, std), the OMIGA authors' code). Both act with tanh(mean). MaMuJoCo behaviour data holds many actions
     at exactly +-1 (about half on HalfCheetah), where the tanh-Gaussian's likelihood needs atanh(+-(1 - 1e-7));
     BC fitted that way stayed far below its data there (docs/algorithms/policy.md)."""
+
+
+class LikelihoodPolicyLearner:
+    """What the learners on :class:`LikelihoodPolicyConfig` share: the actor pi_i (``self.actor``, an
+    :class:`omiga.nets.critics.Actor`) kept in ``state.params["policy"]``, acting with tanh(mean) / the greedy
+    action when deterministic and otherwise sampling its configured distribution."""
+
+    actor: Any
+    action_mask: jnp.ndarray
+    spec: LearnerSpec
+    config: LikelihoodPolicyConfig
+
+    def policy_params(self, state: Any) -> Params:
+        return state.params["policy"]
+
+    def act(self, policy_params: Params, obs: jnp.ndarray, avail: jnp.ndarray | None, key: jax.Array,
+            deterministic: bool) -> jnp.ndarray:
+        out = self.actor.apply(policy_params, obs)
+        return actor_action(self.spec.discrete, out, avail, self.action_mask, key, deterministic,
+                            self.config.policy_distribution)
 
 
 def recorded_config(config: type, recorded: dict[str, Any], discrete: bool) -> dict[str, Any]:

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from omiga.algos.base import Batch, LearnerSpec, LikelihoodPolicyConfig, Metrics, Params, adam, apply_gradients
+from omiga.algos.base import Batch, LearnerSpec, LikelihoodPolicyConfig, LikelihoodPolicyLearner, Metrics, Params, adam, apply_gradients
 from omiga.config import Compat, config_class
 from omiga.nets.critics import Actor, actor_action, actor_log_prob
 
@@ -51,7 +51,7 @@ def bc_loss(log_prob: jnp.ndarray) -> jnp.ndarray:
     return -jnp.mean(log_prob)
 
 
-class BC:
+class BC(LikelihoodPolicyLearner):
     """Behaviour cloning on the :class:`omiga.algos.base.Learner` interface."""
 
     name: ClassVar[str] = "bc"
@@ -92,12 +92,3 @@ class BC:
             return {"accuracy": jnp.mean((greedy == batch.actions).astype(jnp.float32))}
         error = jnp.sum((greedy - batch.actions * self.action_mask) ** 2, axis=-1) / jnp.sum(self.action_mask, axis=-1)
         return {"action_mse": jnp.mean(error)}
-
-    def policy_params(self, state: BCState) -> Params:
-        return state.params["policy"]
-
-    def act(self, policy_params: Params, obs: jnp.ndarray, avail: jnp.ndarray | None, key: jax.Array,
-            deterministic: bool) -> jnp.ndarray:
-        out = self.actor.apply(policy_params, obs)
-        return actor_action(self.spec.discrete, out, avail, self.action_mask, key, deterministic,
-                            self.config.policy_distribution)

@@ -57,11 +57,11 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from omiga.algos.base import Batch, LearnerSpec, LikelihoodPolicyConfig, MixedTDConfig, Metrics, Params, adam, apply_gradients, soft_update
+from omiga.algos.base import Batch, LearnerSpec, LikelihoodPolicyConfig, LikelihoodPolicyLearner, MixedTDConfig, Metrics, Params, adam, apply_gradients, soft_update
 from omiga.algos.omiga import td_target, weighted_log_likelihood
 from omiga.config import Compat, PositiveFloat, PositiveInt, Probability, config_class
 from omiga.nets import policies
-from omiga.nets.critics import Actor, TwinLocalQ, actor_action, actor_log_prob, actor_sample
+from omiga.nets.critics import Actor, TwinLocalQ, actor_log_prob, actor_sample
 from omiga.nets.mixer import StateMixer, mix
 
 
@@ -139,7 +139,7 @@ def masked_twin_td_loss(q_tot: jnp.ndarray, y: jnp.ndarray, row_weight: jnp.ndar
 
 
 # ------------------------------------------------------------------------------------------ learner
-class Icq:
+class Icq(LikelihoodPolicyLearner):
     """ICQ-MA on the :class:`omiga.algos.base.Learner` interface."""
 
     name: ClassVar[str] = "icq"
@@ -235,12 +235,3 @@ class Icq:
         new_state = IcqState(params=new_params, target=new_target,
                              opt={"critic": critic_opt, "policy": policy_opt}, step=state.step + 1)
         return new_state, metrics
-
-    def policy_params(self, state: IcqState) -> Params:
-        return state.params["policy"]
-
-    def act(self, policy_params: Params, obs: jnp.ndarray, avail: jnp.ndarray | None, key: jax.Array,
-            deterministic: bool) -> jnp.ndarray:
-        out = self.actor.apply(policy_params, obs)
-        return actor_action(self.spec.discrete, out, avail, self.action_mask, key, deterministic,
-                            self.config.policy_distribution)

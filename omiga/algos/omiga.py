@@ -31,9 +31,9 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from omiga.algos.base import Batch, LearnerSpec, LikelihoodPolicyConfig, MixedTDConfig, Metrics, Params, adam, apply_gradients, soft_update
+from omiga.algos.base import Batch, LearnerSpec, LikelihoodPolicyConfig, LikelihoodPolicyLearner, MixedTDConfig, Metrics, Params, adam, apply_gradients, soft_update
 from omiga.config import ComputeDtype, PositiveFloat, UnitInterval, config_class
-from omiga.nets.critics import Actor, LocalQ, LocalV, actor_action, actor_log_prob
+from omiga.nets.critics import Actor, LocalQ, LocalV, actor_log_prob
 from omiga.nets.mixer import LocalWeightMixer, StateMixer, mix
 
 EXPONENT_CLIP = 10.0
@@ -94,7 +94,7 @@ def weighted_log_likelihood(weights: jnp.ndarray, log_prob: jnp.ndarray) -> jnp.
 
 
 # ------------------------------------------------------------------------------------------ learner
-class Omiga:
+class Omiga(LikelihoodPolicyLearner):
     """OMIGA on the :class:`omiga.algos.base.Learner` interface."""
 
     name: ClassVar[str] = "omiga"
@@ -178,12 +178,3 @@ class Omiga:
         new_state = OmigaState(params=new_params, target=new_target,
                                opt={"critic": critic_opt, "v": v_opt, "policy": policy_opt}, step=state.step + 1)
         return new_state, metrics
-
-    def policy_params(self, state: OmigaState) -> Params:
-        return state.params["policy"]
-
-    def act(self, policy_params: Params, obs: jnp.ndarray, avail: jnp.ndarray | None, key: jax.Array,
-            deterministic: bool) -> jnp.ndarray:
-        out = self.actor.apply(policy_params, obs)
-        return actor_action(self.spec.discrete, out, avail, self.action_mask, key, deterministic,
-                            self.config.policy_distribution)
