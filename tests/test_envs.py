@@ -81,8 +81,15 @@ def test_evaluation_in_real_mamujoco(obs_mode):
     params = jax.vmap(learner.policy_params)(states)
     evaluator = Evaluator(lambda n: MaMuJoCoVecEnv("HalfCheetah", "6x1", n, episode_limit=limit), obs_mode, num_episodes=3)
     first = evaluator.evaluate(learner, params)
-    second = evaluator.evaluate(learner, params)
+    seen: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    second = evaluator.evaluate(learner, params, lambda s, a, active: seen.append((s.copy(), a.copy(), active.copy())))
     evaluator.close()
+    # the observer sees each of the limit steps of all 2 x 3 copies, before it is taken, and changes nothing
+    assert len(seen) == limit
+    assert seen[0][0].shape == (6, spec.state_dim) and seen[0][1].shape == (6, spec.num_agents, spec.action_dim)
+    assert all(active.all() for _, _, active in seen)
+    np.testing.assert_array_equal(seen[0][0][:3], seen[0][0][3:])   # common starts across seeds
+    assert not np.allclose(seen[0][0], seen[-1][0])
     assert first.returns.shape == (2, 3)
     assert (first.lengths == limit).all()  # HalfCheetah never terminates early
     np.testing.assert_array_equal(first.returns, second.returns)

@@ -67,8 +67,11 @@ class Evaluator:
             self._act_cache[key] = jax.jit(jax.vmap(act))
         return self._act_cache[key]
 
-    def evaluate(self, learner: Learner, policy_params: Any) -> EvaluationResult:
-        """``policy_params`` carry a leading seed axis [S, ...]."""
+    def evaluate(self, learner: Learner, policy_params: Any,
+                 observe: Callable[[np.ndarray, np.ndarray, np.ndarray], None] | None = None) -> EvaluationResult:
+        """``policy_params`` carry a leading seed axis [S, ...]. ``observe(state, actions, active)``, where given,
+        sees every step before it is taken: the global states [S * episodes, ...], the actions chosen for them
+        and which copies are still in their first episode (diagnostics; scripts/mamujoco_gait.py)."""
         num_seeds = int(jax.tree_util.tree_leaves(policy_params)[0].shape[0])
         env, act = self._env_for(num_seeds), self._act_fn(learner)
         E = self.num_episodes
@@ -80,6 +83,8 @@ class Evaluator:
         while active.any():
             split = lambda x: None if x is None else jnp.asarray(x).reshape(num_seeds, E, *x.shape[1:])
             actions = np.asarray(act(policy_params, split(obs), split(state), split(avail)))
+            if observe is not None:
+                observe(state, actions.reshape(env.num_envs, *actions.shape[2:]), active)
             result = env.step(actions.reshape(env.num_envs, *actions.shape[2:]), active)
             total += np.where(active, result.reward, 0.0)
             length += active
