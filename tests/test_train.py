@@ -219,3 +219,38 @@ def test_one_seed_prints_no_spread_over_seeds(capsys):
     assert capsys.readouterr().out == "seed 7: return 2.0 +- 1.0 over 2 episodes, normalised score 5.0\n"
     _print_returns(np.array([[1.0, 3.0], [5.0, 5.0]]), None, [0, 1])
     assert capsys.readouterr().out.splitlines()[-1] == "mean over seeds: return 3.5 +- 1.5"
+
+
+def test_a_non_finite_metric_is_logged_warned_about_once_and_kept_out_of_tensorboard(tmp_path):
+    """A diverging critic: the CSV keeps inf/nan as they are, one warning names the metric, step and seeds,
+    and TensorBoard gets only the finite values."""
+    from omiga.train.logger import RunLogger
+
+    logger = RunLogger(tmp_path, seeds=[0, 1], tensorboard=True)
+    with pytest.warns(RuntimeWarning, match=r"metrics\.csv: q_loss is not finite at step 2 \(seeds \[1\]\): training diverged") as caught:
+        logger.log_metrics(1, {"q_loss": np.array([1.0, 2.0])}, 10.0)
+        logger.log_metrics(2, {"q_loss": np.array([1.5, np.inf])}, 10.0)
+        logger.log_metrics(3, {"q_loss": np.array([np.nan, np.inf])}, 10.0)
+    logger.close()
+    assert len([w for w in caught if issubclass(w.category, RuntimeWarning)]) == 1
+    rows = list(csv.DictReader((tmp_path / "metrics.csv").open()))
+    assert [r["q_loss"] for r in rows] == ["1.0", "2.0", "1.5", "inf", "nan", "inf"]
+    assert _scalar_steps(tmp_path / "tb" / "seed_1", "train/q_loss") == [1]
+    assert _scalar_steps(tmp_path / "tb" / "seed_0", "train/q_loss") == [1, 2]
+
+
+def _scalar_steps(folder, tag: str) -> list[int]:
+    """The steps of ``tag``'s scalars in a TensorBoard event folder (records: u64 length, u32 crc, event, u32 crc)."""
+    import struct
+
+    from tensorboardX.proto.event_pb2 import Event
+
+    steps = []
+    for path in sorted(folder.glob("events.out.tfevents.*")):
+        data, at = path.read_bytes(), 0
+        while at < len(data):
+            (length,) = struct.unpack("<Q", data[at:at + 8])
+            event = Event.FromString(data[at + 12:at + 12 + length])
+            at += 12 + length + 4
+            steps += [event.step for v in event.summary.value if v.tag == tag]
+    return steps

@@ -2,6 +2,9 @@
 
 On ``--resume`` rows logged after the checkpoint's step are dropped (they will be produced again) and
 TensorBoard purges its events past that step, so a resumed run's logs read as one uninterrupted run.
+A metric that turns NaN or infinite (a diverging critic) is written to ``metrics.csv`` as it is, warned about
+once per metric naming the step and seeds, and left out of TensorBoard, whose writer would otherwise print a
+message naming nothing at every log step.
 """
 
 from __future__ import annotations
@@ -9,6 +12,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -49,6 +53,7 @@ class RunLogger:
             _truncate_csv(self.eval_path, resume_step)
         self.writers = ([SummaryWriter(str(self.out_dir / "tb" / f"seed_{s}"), purge_step=resume_step) for s in self.seeds]
                         if tensorboard else [])
+        self._non_finite: set[str] = set()
 
     def _append(self, path: Path, header: list[str], rows: list[list[Any]]) -> None:
         new = not path.exists()
@@ -62,9 +67,17 @@ class RunLogger:
         names = sorted(metrics)
         rows = [[step, seed] + [float(metrics[n][i]) for n in names] + [steps_per_second] for i, seed in enumerate(self.seeds)]
         self._append(self.metrics_path, ["step", "seed", *names, "steps_per_second"], rows)
+        for n in names:
+            bad = ~np.isfinite(np.asarray(metrics[n], dtype=np.float64))
+            if bad.any() and n not in self._non_finite:
+                self._non_finite.add(n)
+                seeds = [s for s, b in zip(self.seeds, bad) if b]
+                warnings.warn(f"{self.metrics_path}: {n} is not finite at step {step} (seeds {seeds}): training "
+                              "diverged there", RuntimeWarning, stacklevel=2)
         for i, writer in enumerate(self.writers):
             for n in names:
-                writer.add_scalar(f"train/{n}", float(metrics[n][i]), step)
+                if np.isfinite(float(metrics[n][i])):
+                    writer.add_scalar(f"train/{n}", float(metrics[n][i]), step)
             writer.add_scalar("train/steps_per_second", steps_per_second, step)
 
     def log_evaluation(self, step: int, returns: np.ndarray, normalised: np.ndarray | None,
