@@ -82,10 +82,11 @@ class Evaluator:
         wins: np.ndarray | None = None
         while active.any():
             split = lambda x: None if x is None else jnp.asarray(x).reshape(num_seeds, E, *x.shape[1:])
-            actions = np.asarray(act(policy_params, split(obs), split(state), split(avail)))
+            seed_major = np.asarray(act(policy_params, split(obs), split(state), split(avail)))
+            actions = seed_major.reshape(env.num_envs, *seed_major.shape[2:])
             if observe is not None:
-                observe(state, actions.reshape(env.num_envs, *actions.shape[2:]), active)
-            result = env.step(actions.reshape(env.num_envs, *actions.shape[2:]), active)
+                observe(state, actions, active)
+            result = env.step(actions, active)
             total += np.where(active, result.reward, 0.0)
             length += active
             if "won" in result.info:
