@@ -61,10 +61,9 @@ def policy_gaits(checkpoint: str, episodes: int) -> tuple[np.ndarray, list[dict[
 def dataset_gaits(name: str, qpos_size: int) -> tuple[np.ndarray, list[dict[str, float]]]:
     """(episode returns, one gait per episode) of a dataset."""
     data, _ = open_dataset(name)
-    starts = np.r_[0, np.cumsum(data.episode_lengths)[:-1]]
-    returns = np.add.reduceat(data.reward, starts)
-    gaits = [gait(data.state[a:a + n], data.actions[a:a + n], qpos_size) for a, n in zip(starts, data.episode_lengths)]
-    return returns, gaits
+    gaits = [gait(data.state[a:a + n], data.actions[a:a + n], qpos_size)
+             for a, n in zip(data.episode_starts, data.episode_lengths)]
+    return data.episode_returns(), gaits
 
 
 def _describe(label: str, returns: np.ndarray, gaits: list[dict[str, float]]) -> None:
