@@ -67,16 +67,16 @@ class RunLogger:
         names = sorted(metrics)
         rows = [[step, seed] + [float(metrics[n][i]) for n in names] + [steps_per_second] for i, seed in enumerate(self.seeds)]
         self._append(self.metrics_path, ["step", "seed", *names, "steps_per_second"], rows)
+        finite = {n: np.isfinite(np.asarray(metrics[n], dtype=np.float64)) for n in names}
         for n in names:
-            bad = ~np.isfinite(np.asarray(metrics[n], dtype=np.float64))
-            if bad.any() and n not in self._non_finite:
+            if not finite[n].all() and n not in self._non_finite:
                 self._non_finite.add(n)
-                seeds = [s for s, b in zip(self.seeds, bad) if b]
+                seeds = [s for s, ok in zip(self.seeds, finite[n]) if not ok]
                 warnings.warn(f"{self.metrics_path}: {n} is not finite at step {step} (seeds {seeds}): training "
                               "diverged there", RuntimeWarning, stacklevel=2)
         for i, writer in enumerate(self.writers):
             for n in names:
-                if np.isfinite(float(metrics[n][i])):
+                if finite[n][i]:
                     writer.add_scalar(f"train/{n}", float(metrics[n][i]), step)
             writer.add_scalar("train/steps_per_second", steps_per_second, step)
 
