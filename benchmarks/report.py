@@ -35,7 +35,9 @@ def suite_table(records_dir: Path, suites: tuple[str, ...], smax: bool) -> str |
 def blocks() -> dict[Path, dict[str, str]]:
     """Generated tables per target file: {file: {block name: markdown}}."""
     results = HERE / "results"
-    readme = {"train_speed": speed_table(json.loads((results / "train_speed.json").read_text()))}
+    # train_speed.json (the project's reference machine) and train_speed_<machine>.json from other CPUs,
+    # each into the README block named after its file
+    readme = {path.stem: speed_table(json.loads(path.read_text())) for path in sorted(results.glob("train_speed*.json"))}
     if (results / "algorithm_speed.json").exists():
         readme["algorithm_speed"] = algorithm_speed_table(json.loads((results / "algorithm_speed.json").read_text()))
     out = {HERE / "README.md": readme}

@@ -385,7 +385,9 @@ def test_committed_report_is_the_one_the_committed_records_generate(tmp_path: Pa
     """results/report is never edited by hand: regenerated from results/records (as ``make report`` does, with the
     speed files by their repository-relative paths), its README and marl_eval.json come out byte for byte."""
     monkeypatch.chdir(REPO)
-    speed = report_cli.read_speed([f"benchmarks/results/{name}.json" for name in ("train_speed", "algorithm_speed", "eval_speed")])
+    other_machines = sorted(str(p.relative_to(REPO)) for p in (REPO / "benchmarks" / "results").glob("train_speed_*.json"))
+    speed = report_cli.read_speed([f"benchmarks/results/{name}.json" for name in ("train_speed", "algorithm_speed", "eval_speed")]
+                                  + other_machines)
     readme = report.write_report(load_records(["results/records"]), tmp_path, speed)
     committed = REPO / "results" / "report"
     assert readme.read_text() == (committed / "README.md").read_text(), "results/report is stale: run `make report`"
