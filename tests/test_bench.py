@@ -372,6 +372,21 @@ def test_unreachable_ray_cluster_is_one_line_naming_the_address(tmp_path, monkey
     assert not (tmp_path / "records").exists() or not any((tmp_path / "records").rglob("*.json"))
 
 
+def test_algos_takes_an_algorithm_by_its_name_or_its_folder_form(tmp_path, capsys):
+    """``--algos omiga-wo-w`` (the form --dry-run prints in run folders) selects omiga-w/o-w like its own name."""
+    from omiga.cli.main import main
+
+    def dry_run(algos: str, status: int = 0) -> list[str]:
+        assert main(["bench", "ablation-w", "--dry-run", "--algos", algos, "--datasets", "halfcheetah-6x1-medium-lite",
+                     "--runs", str(tmp_path / "runs"), "--records", str(tmp_path / "records")]) == status
+        out = capsys.readouterr()
+        return [line.split(":")[0] for line in out.out.splitlines()] if status == 0 else out.err.splitlines()
+
+    assert dry_run("omiga-wo-w") == dry_run("omiga-w/o-w") == ["halfcheetah-6x1-medium-lite/omiga-wo-w"]
+    assert dry_run("omiga,omiga-local-w") == ["halfcheetah-6x1-medium-lite/omiga", "halfcheetah-6x1-medium-lite/omiga-local-w"]
+    assert dry_run("omiga-wow", status=2) == ["omiga: error: --algos: not in the suite: omiga-wow"]
+
+
 def test_a_record_trained_with_another_config_is_stale_and_trains_again(tmp_path):
     """A record from before a paper setting applied (alpha 10 on HalfCheetah-medium, now 1) is not done: the dry
     run names the difference and the sweep trains the cell again; an 'auto' dtype accepts either dtype."""

@@ -35,7 +35,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                                                    "(e.g. auto or ray://head:10001; default: start a local Ray)")
     p.add_argument("--cpus-per-run", type=checked(PositiveFloat), default=1.0,
                    help="ray backend: CPUs reserved by each cell (a number > 0; default 1)")
-    p.add_argument("--algos", default=None, help="only these algorithms (comma list)")
+    p.add_argument("--algos", default=None,
+                   help="only these algorithms (comma list of names, or their run-folder form: omiga-wo-w for omiga-w/o-w)")
     p.add_argument("--datasets", default=None, help="only these datasets (comma list)")
     p.add_argument("--dry-run", action="store_true", help="print the cells and their state; train nothing")
     p.add_argument("--no-progress", action="store_true", help="no progress display")
@@ -54,13 +55,19 @@ def _list_suites() -> int:
 
 
 def _selected(cells: list, option: str | None, attribute: str, flag: str) -> list:
+    from omiga.bench.suites import algo_slug
+
     if option is None:
         return cells
+    names = {getattr(c, attribute) for c in cells}
+    # a name's folder form is accepted too (omiga-wo-w for omiga-w/o-w), as --dry-run prints it in run folders
+    by_given = {algo_slug(name): name for name in names} | {name: name for name in names}
     wanted = [x for x in option.split(",") if x]
-    unknown = sorted(set(wanted) - {getattr(c, attribute) for c in cells})
+    unknown = sorted(set(wanted) - by_given.keys())
     if unknown:
         raise OmigaInputError(flag, f"not in the suite: {', '.join(unknown)}")
-    return [c for c in cells if getattr(c, attribute) in wanted]
+    chosen = {by_given[x] for x in wanted}
+    return [c for c in cells if getattr(c, attribute) in chosen]
 
 
 def run_bench(args: argparse.Namespace) -> int:
