@@ -648,7 +648,8 @@ def speed_section(speed: dict[str, dict[str, Any]]) -> str:
         shapes = record["shapes"].values()
         if all("torch_reference" in s and set(DTYPES) <= s["omiga"].keys() for s in shapes):
             parts += ["OMIGA's update against the PyTorch reference (it/s per seed):", speed_table(record)]
-        if any("algorithms" in s for s in shapes):
+        # the benchmark always times omiga's own row; a table of that row alone (--algos '') says nothing new
+        if any(len(s.get("algorithms", {})) > 1 for s in shapes):
             parts += ["Every algorithm's update (float32, one seed):", algorithm_speed_table(record)]
         parts += ["Seeds trained together (vmapped):", seeds_batch_table(record)]
     return "\n\n".join(parts)
