@@ -13,7 +13,8 @@ A record is written once, atomically, when its run has finished, at
 - ``evaluations``: a list of {``step``, ``return_mean``, ``return_std``, ``normalised_score``, ``win_rate``}
   (score and win rate null where they do not apply), the last one being ``final``;
 - ``final``: the last evaluation;
-- ``iterations_per_s`` (gradient steps per second of this seed's batch, training only),
+- ``iterations_per_s`` (gradient steps per second of this seed's batch, training only: the median of the
+  logged rates, robust to a suspended or briefly overloaded stretch),
   ``train_seconds``, ``wall_seconds`` (the cell's, all calls together; a call killed midway counts up
   to its last beat, at most 30 s short), ``commit`` (of the last call
   that trained it: a cell shared by suites may be recorded later, by other code), ``device`` (where it

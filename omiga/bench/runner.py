@@ -129,20 +129,32 @@ def _results(run_dir: Path) -> dict[str, Any] | None:
     return json.loads(path.read_text()) if path.exists() else None
 
 
-def _train_seconds(run_dir: Path) -> float:
-    """Training time of the whole run from ``metrics.csv`` (it survives resumes: rows past a checkpoint are
-    dropped and logged again): each row's steps since the previous row over its steps/s."""
+def _logged_rates(run_dir: Path) -> list[tuple[int, float]]:
+    """(step, steps/s) of each row of ``metrics.csv``, by step (it survives resumes: rows past a checkpoint are
+    dropped and logged again; the seeds of a batch share one row rate)."""
     path = run_dir / "metrics.csv"
     if not path.exists():
-        return 0.0
+        return []
     with path.open(newline="") as f:
         rows = [r for r in csv.DictReader(f) if r.get("steps_per_second")]
-    by_step = sorted({int(r["step"]): float(r["steps_per_second"]) for r in rows}.items())
+    return sorted({int(r["step"]): float(r["steps_per_second"]) for r in rows}.items())
+
+
+def _train_seconds(run_dir: Path) -> float:
+    """Training time of the whole run: each logged row's steps since the previous row over its steps/s."""
     seconds, previous = 0.0, 0
-    for step, rate in by_step:
+    for step, rate in _logged_rates(run_dir):
         seconds += (step - previous) / rate if rate > 0 else 0.0
         previous = step
     return seconds
+
+
+def _typical_rate(run_dir: Path) -> float | None:
+    """The run's it/s: the median of its logged row rates, so that a stretch where the process was suspended
+    (SIGSTOP, a laptop asleep) or the machine briefly overloaded does not stand for the whole run, as it would
+    in steps / train_seconds."""
+    rates = [rate for _, rate in _logged_rates(run_dir) if rate > 0]
+    return round(statistics.median(rates), 2) if rates else None
 
 
 def _device() -> str:
@@ -196,7 +208,7 @@ def cell_records(suite: str, protocol: str, cell: Cell, run_dir: Path, calls: li
         "dataset": cell.dataset, "task": task, "quality": quality, "env": metadata["env"],
         "dataset_checksum": run["dataset_checksum"], "behaviour_return": run["behaviour_return"],
         "behaviour_win_rate": run.get("behaviour_win_rate"), "seeds_in_batch": list(cell.protocol.seeds),
-        "iterations_per_s": round(cell.protocol.steps / train_seconds, 2) if train_seconds else None,
+        "iterations_per_s": _typical_rate(run_dir),
         "train_seconds": round(train_seconds, 1), "wall_seconds": round(sum(c["seconds"] or 0.0 for c in calls), 1),
         # the code of the last call that trained (a shared cell may be recorded by a later one)
         "commit": next((c["commit"] for c in reversed(calls) if c["commit"]), code_version()), "device": _devices_of(calls),
