@@ -19,8 +19,9 @@ from helpers import jax_cache_env, save_hopper_shaped_dataset
 
 from omiga import devices
 from omiga.bench.records import REQUIRED, load_records, read_record, record_path
-from omiga.bench.runner import (LOCK_FILE, WALL_FILE, _device, _devices_of, _pinned_pool, _timed_call, _train_seconds,
-                                _typical_rate, cell_state, core_slices, is_recorded, run_dir_of, run_sweep, train_cell)
+from omiga.bench.runner import (LOCK_FILE, WALL_FILE, _device, _devices_of, _logged_rates, _pinned_pool, _timed_call,
+                                _train_seconds, _typical_rate, cell_state, core_slices, is_recorded, run_dir_of, run_sweep,
+                                train_cell)
 from omiga.bench.suites import PROTOCOLS, get_suite, load_suite_file, named_suites
 from omiga.errors import OmigaInputError
 
@@ -135,7 +136,7 @@ def test_a_run_resumed_elsewhere_names_each_device_once():
 def test_training_time_is_summed_over_log_rows(tmp_path):
     (tmp_path / "metrics.csv").write_text("step,seed,loss,steps_per_second\n"
                                           "100,0,1.0,50.0\n100,1,1.0,50.0\n300,0,1.0,100.0\n300,1,1.0,100.0\n")
-    assert _train_seconds(tmp_path) == pytest.approx(100 / 50 + 200 / 100)
+    assert _train_seconds(_logged_rates(tmp_path)) == pytest.approx(100 / 50 + 200 / 100)
 
 
 def test_a_suspended_stretch_does_not_stand_for_the_runs_speed(tmp_path):
@@ -143,9 +144,9 @@ def test_a_suspended_stretch_does_not_stand_for_the_runs_speed(tmp_path):
     rows = [(1000, 40.0), (2000, 42.0), (3000, 0.5), (4000, 41.0), (5000, 39.0)]
     (tmp_path / "metrics.csv").write_text("step,seed,loss,steps_per_second\n" +
                                           "".join(f"{step},{seed},1.0,{rate}\n" for step, rate in rows for seed in (0, 1)))
-    assert _train_seconds(tmp_path) == pytest.approx(sum(1000 / rate for _, rate in rows))
-    assert _typical_rate(tmp_path) == 40.0
-    assert _typical_rate(tmp_path / "missing") is None
+    assert _train_seconds(_logged_rates(tmp_path)) == pytest.approx(sum(1000 / rate for _, rate in rows))
+    assert _typical_rate(_logged_rates(tmp_path)) == 40.0
+    assert _logged_rates(tmp_path / "missing") == [] and _typical_rate([]) is None
 
 
 def test_a_call_keeps_its_wall_time_current_while_it_runs(tmp_path):

@@ -140,21 +140,22 @@ def _logged_rates(run_dir: Path) -> list[tuple[int, float]]:
     return sorted({int(r["step"]): float(r["steps_per_second"]) for r in rows}.items())
 
 
-def _train_seconds(run_dir: Path) -> float:
-    """Training time of the whole run: each logged row's steps since the previous row over its steps/s."""
+def _train_seconds(rates: list[tuple[int, float]]) -> float:
+    """Training time of the whole run from its :func:`_logged_rates`: each row's steps since the previous row over
+    its steps/s."""
     seconds, previous = 0.0, 0
-    for step, rate in _logged_rates(run_dir):
+    for step, rate in rates:
         seconds += (step - previous) / rate if rate > 0 else 0.0
         previous = step
     return seconds
 
 
-def _typical_rate(run_dir: Path) -> float | None:
-    """The run's it/s: the median of its logged row rates, so that a stretch where the process was suspended
+def _typical_rate(rates: list[tuple[int, float]]) -> float | None:
+    """The run's it/s: the median of its :func:`_logged_rates`, so that a stretch where the process was suspended
     (SIGSTOP, a laptop asleep) or the machine briefly overloaded does not stand for the whole run, as it would
     in steps / train_seconds."""
-    rates = [rate for _, rate in _logged_rates(run_dir) if rate > 0]
-    return round(statistics.median(rates), 2) if rates else None
+    positive = [rate for _, rate in rates if rate > 0]
+    return round(statistics.median(positive), 2) if positive else None
 
 
 def _device() -> str:
@@ -199,7 +200,8 @@ def cell_records(suite: str, protocol: str, cell: Cell, run_dir: Path, calls: li
     run = summary["run"]
     metadata = run["dataset_metadata"]
     task, quality = _dataset_identity(cell.dataset, metadata)
-    train_seconds = _train_seconds(run_dir)
+    rates = _logged_rates(run_dir)
+    train_seconds = _train_seconds(rates)
     common = {
         "suite": suite, "protocol": protocol, "cell": cell.slug, "label": cell.label, "algo": cell.algo,
         "overrides": dict(cell.overrides), "algo_config": run["algo_config"],
@@ -208,7 +210,7 @@ def cell_records(suite: str, protocol: str, cell: Cell, run_dir: Path, calls: li
         "dataset": cell.dataset, "task": task, "quality": quality, "env": metadata["env"],
         "dataset_checksum": run["dataset_checksum"], "behaviour_return": run["behaviour_return"],
         "behaviour_win_rate": run.get("behaviour_win_rate"), "seeds_in_batch": list(cell.protocol.seeds),
-        "iterations_per_s": _typical_rate(run_dir),
+        "iterations_per_s": _typical_rate(rates),
         "train_seconds": round(train_seconds, 1), "wall_seconds": round(sum(c["seconds"] or 0.0 for c in calls), 1),
         # the code of the last call that trained (a shared cell may be recorded by a later one)
         "commit": next((c["commit"] for c in reversed(calls) if c["commit"]), code_version()), "device": _devices_of(calls),
