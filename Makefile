@@ -56,9 +56,7 @@ bench: $(STAMP) | $(TMPDIR)
 
 # The benchmark report, generated from the committed run records and speed records (docs/bench.md).
 report: $(STAMP) | $(TMPDIR)
-	$(VPY) -m omiga report results/records --out results/report --speed benchmarks/results/train_speed.json \
-		benchmarks/results/algorithm_speed.json $(wildcard benchmarks/results/eval_speed.json) \
-		$(wildcard benchmarks/results/train_speed_*.json)
+	$(VPY) -m omiga report results/records --out results/report --speed benchmarks/results
 
 # Regenerate constraints.txt: the newest releases within pyproject.toml's ranges (torch held at
 # TORCH_VERSION, mujoco at MUJOCO_VERSION), resolved in a fresh virtual environment, frozen with their exact versions.

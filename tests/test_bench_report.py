@@ -272,6 +272,23 @@ def test_foreign_or_broken_files_stop_with_one_line_naming_them(tmp_path: Path) 
     assert len(report.prepare([record, dict(record)])) == 1  # the same record given twice counts once
 
 
+def test_a_speed_folder_gives_its_records_this_machine_first_then_other_machines_by_name(tmp_path: Path) -> None:
+    """``--speed benchmarks/results`` reads every record there, in the order the report's sections take."""
+    for name in ("train_speed_zen.json", "train_speed.json", "eval_speed.json", "algorithm_speed.json",
+                 "train_speed_arm.json", "notes.txt"):
+        (tmp_path / name).write_text("{}")
+    names = [Path(path).name for path in report_cli.speed_files(str(tmp_path))]
+    assert names == ["train_speed.json", "algorithm_speed.json", "eval_speed.json", "train_speed_arm.json",
+                     "train_speed_zen.json"]
+    assert report_cli.speed_files(str(tmp_path / "train_speed.json")) == [str(tmp_path / "train_speed.json")]
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(OmigaInputError, match=f"^{empty}: a folder with no speed benchmark records"):
+        report_cli.read_speed([str(empty)])
+    with pytest.raises(OmigaInputError, match="not a speed benchmark record"):  # each expanded file is checked
+        report_cli.read_speed([str(tmp_path)])
+
+
 def parser() -> argparse.ArgumentParser:
     p = OneLineParser(prog="omiga")
     report_cli.register(p.add_subparsers(dest="command", required=True))
@@ -385,9 +402,7 @@ def test_committed_report_is_the_one_the_committed_records_generate(tmp_path: Pa
     """results/report is never edited by hand: regenerated from results/records (as ``make report`` does, with the
     speed files by their repository-relative paths), its README and marl_eval.json come out byte for byte."""
     monkeypatch.chdir(REPO)
-    other_machines = sorted(str(p.relative_to(REPO)) for p in (REPO / "benchmarks" / "results").glob("train_speed_*.json"))
-    speed = report_cli.read_speed([f"benchmarks/results/{name}.json" for name in ("train_speed", "algorithm_speed", "eval_speed")]
-                                  + other_machines)
+    speed = report_cli.read_speed(["benchmarks/results"])
     readme = report.write_report(load_records(["results/records"]), tmp_path, speed)
     committed = REPO / "results" / "report"
     assert readme.read_text() == (committed / "README.md").read_text(), "results/report is stale: run `make report`"

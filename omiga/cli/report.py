@@ -2,6 +2,7 @@
 
     omiga report results/records                       # every seed<k>.json under the folder
     omiga report results/records/alpha --out results/alpha-report
+    omiga report results/records --speed benchmarks/results   # every speed record in the folder
     omiga report results/records --speed benchmarks/results/train_speed.json benchmarks/results/algorithm_speed.json
 """
 
@@ -21,18 +22,36 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("report", help="render run records of benchmark sweeps as a report")
     p.add_argument("records", nargs="+", help="run record files or folders (searched for seed<k>.json)")
     p.add_argument("--out", default="results/report", help="report folder (default results/report)")
-    p.add_argument("--speed", nargs="+", action="extend", default=[], metavar="FILE",
-                   help="speed benchmark JSON records to add a speed section (benchmarks/results/train_speed.json, "
-                        "algorithm_speed.json)")
+    p.add_argument("--speed", nargs="+", action="extend", default=[], metavar="PATH",
+                   help="speed benchmark JSON records, or folders of them, to add a speed section "
+                        "(benchmarks/results, or files in it such as train_speed.json)")
     p.add_argument("--bootstrap-reps", type=checked(PositiveInt), default=2000,
                    help="bootstrap replications of the interval estimates (an integer >= 1; default 2000)")
     p.set_defaults(func=run_report)
 
 
+# The report's speed sections follow this order; other machines' train_speed_<machine>.json come after, by name.
+SPEED_FILES_FIRST = ("train_speed.json", "algorithm_speed.json", "eval_speed.json")
+
+
+def speed_files(path: str) -> list[str]:
+    """``path`` itself if it is a file; a folder's ``*.json`` files, those of ``SPEED_FILES_FIRST`` first."""
+    folder = Path(path)
+    if not folder.is_dir():
+        return [path]
+    names = sorted(p.name for p in folder.glob("*.json"))
+    first = [name for name in SPEED_FILES_FIRST if name in names]
+    ordered = first + [name for name in names if name not in first]
+    if not ordered:
+        raise OmigaInputError(path, "a folder with no speed benchmark records (*.json)")
+    return [str(Path(path, name)) for name in ordered]
+
+
 def read_speed(paths: list[str]) -> dict[str, dict[str, Any]]:
-    """Speed benchmark records by their path as given; a file that is not one raises one line naming it."""
+    """Speed benchmark records by their file path, folders expanded by ``speed_files``; a file that is not one
+    raises one line naming it."""
     speed = {}
-    for path in paths:
+    for path in (file for given in paths for file in speed_files(given)):
         try:
             record = json.loads(Path(path).read_text())
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
