@@ -15,6 +15,7 @@ import pytest
 
 from omiga.bench import report
 from omiga.bench.records import load_records, record_path, write_record
+from omiga.bench.suites import trained_config
 from omiga.cli import report as report_cli
 from omiga.cli.options import OneLineParser
 from omiga.errors import OmigaInputError
@@ -36,8 +37,10 @@ def final_return(dataset: str, algo: str, seed: int, shift: float = 0.0) -> floa
 
 def make_record(suite: str, dataset: str, algo: str, seed: int, overrides: dict[str, Any] | None = None,
                 shift: float = 0.0, seeds: tuple[int, ...] = SEEDS) -> dict[str, Any]:
-    """A run record as the sweep runner writes it: two evaluations, the second the final one."""
+    """A run record as the sweep runner writes it: two evaluations, the second the final one, trained with the
+    config the cell trains with now (its matmul dtype unstated)."""
     overrides = overrides or {}
+    config = {k: v for k, v in json.loads(json.dumps(trained_config(algo, dataset, overrides))).items() if k != "compute_dtype"}
     task, quality, base = {**MUJOCO, **SMAX}[dataset]
     smax = dataset.startswith("smax-")
     final = final_return(dataset, algo, seed, shift)
@@ -50,7 +53,7 @@ def make_record(suite: str, dataset: str, algo: str, seed: int, overrides: dict[
     slug = algo.replace("/", "") + "".join(f"+{k}={v}" for k, v in overrides.items())
     evaluations = [evaluation(2500, final / 2), evaluation(5000, final)]
     return {"suite": suite, "protocol": "reduced", "cell": f"{dataset}/{slug}", "label": label, "algo": algo,
-            "overrides": overrides, "algo_config": {}, "train_config": {"steps": 5000, "eval_episodes": 32, "seeds": list(seeds)},
+            "overrides": overrides, "algo_config": config, "train_config": {"steps": 5000, "eval_episodes": 32, "seeds": list(seeds)},
             "dataset": dataset, "task": task, "quality": quality, "env": "smax" if smax else "mamujoco",
             "dataset_checksum": "0" * 64, "behaviour_return": {"mean": base * 0.8, "std": 10.0},
             "behaviour_win_rate": 0.25 if smax else None, "seed": seed, "seeds_in_batch": list(seeds),
@@ -407,6 +410,25 @@ def test_committed_report_is_the_one_the_committed_records_generate(tmp_path: Pa
     committed = REPO / "results" / "report"
     assert readme.read_text() == (committed / "README.md").read_text(), "results/report is stale: run `make report`"
     assert (tmp_path / "marl_eval.json").read_bytes() == (committed / "marl_eval.json").read_bytes()
+
+
+def test_cells_trained_with_an_earlier_config_are_marked_and_listed_under_their_table() -> None:
+    """A record from before a default changed (here the continuous policy, tanh-Gaussian before) is what the
+    next sweep trains again: its cell carries the mark and the note under the table says how it differs."""
+    current = [make_record("ablation-w", "hopper-3x1-medium-lite", "omiga", seed) for seed in SEEDS]
+    earlier = [{**r, "algo_config": {**r["algo_config"], "policy_distribution": "tanh-gaussian"}} for r in current]
+    mixed = report.prepare(earlier[:1] + current[1:] + [make_record("ablation-w", "hopper-3x1-medium-lite", "bc", s)
+                                                        for s in SEEDS])
+    (row,) = [line for line in report.results_table(mixed).splitlines() if line.startswith("| hopper")]
+    cells = dict(zip(report.column_order(mixed), (cell.strip("*") for cell in row.strip("| ").split(" | ")[2:])))
+    assert cells["omiga"].endswith(f" {report.STALE_MARK}") and report.STALE_MARK not in cells["bc"]
+    assert report.stale_text(mixed).endswith(
+        "\n\n- hopper-3x1-medium-lite, omiga: policy_distribution tanh-gaussian (now gaussian)")
+    assert report.stale_text(report.prepare(current)) is None
+    assert report.STALE_MARK not in report.results_table(report.prepare(current))
+    renamed = {**current[0], "overrides": {"no_such_field": 1}, "cell": "hopper-3x1-medium-lite/omiga+no_such_field=1"}
+    (difference,) = report.stale_differences(renamed)
+    assert difference.startswith("overrides no longer valid (") and "no_such_field" in difference
 
 
 def test_the_protocol_names_the_matmul_dtype_each_column_used():

@@ -45,6 +45,7 @@ ALGO_ORDER = ("bc", "bcq-ma", "cql-ma", "icq", "omar", "omiga", "omiga-w/o-w", "
 ABLATION_SUITE = "ablation-w"
 DTYPES = ("float32", "bfloat16")
 SIGNIFICANCE = 0.05
+STALE_MARK = "†"   # a cell trained with an earlier config than it trains with now (:func:`stale_differences`)
 SETTLE_WINDOW = 3   # evaluations compared with the ones before them to tell whether returns have levelled off
 # Aggregates of a [runs, datasets] matrix of normalised scores (0-100, so the optimality gap's threshold is 100).
 AGGREGATES: dict[str, Callable[[np.ndarray], float]] = {
@@ -103,6 +104,28 @@ def _column(record: Record, settings: dict[str, Any]) -> str:
     if not settings:
         return record["label"]
     return " ".join([record["algo"], *(f"{k}={v}" for k, v in record["overrides"].items() if k not in settings)])
+
+
+def stale_differences(record: Record) -> tuple[str, ...]:
+    """How the config ``record`` trained with differs from what its algorithm, dataset and overrides train now
+    (:func:`omiga.bench.suites.config_differences`), e.g. ``policy_distribution tanh-gaussian (now gaussian)``;
+    empty where it is current. ``omiga bench`` trains a cell with such records again."""
+    from omiga.envs import DISCRETE_ENV_FAMILIES
+
+    key = (record["algo"], str(record["dataset"]), json.dumps(record["overrides"], sort_keys=True),
+           json.dumps(record.get("algo_config") or {}, sort_keys=True), record.get("env") in DISCRETE_ENV_FAMILIES)
+    return _stale_differences(*key)
+
+
+@cache
+def _stale_differences(algo: str, dataset: str, overrides: str, recorded: str, discrete: bool) -> tuple[str, ...]:
+    from omiga.bench.suites import config_differences
+
+    given = {k: tuple(v) if isinstance(v, list) else v for k, v in json.loads(overrides).items()}
+    try:
+        return tuple(config_differences(algo, dataset, given, json.loads(recorded), discrete))
+    except OmigaInputError as error:  # an override the algorithm no longer takes, or a value now out of range
+        return (f"overrides no longer valid ({error})",)
 
 
 def group(records: Iterable[Record], *fields: str) -> dict[tuple[Any, ...], list[Record]]:
@@ -211,6 +234,8 @@ def cell_text(runs: list[Record], expected: int) -> str:
         text += f" ({', '.join(extras)})"
     if len(runs) < expected:
         text += f" ({len(runs)} seed{'s' if len(runs) > 1 else ''})"
+    if any(stale_differences(r) for r in runs):
+        text += f" {STALE_MARK}"
     return text
 
 
@@ -234,6 +259,22 @@ def results_table(records: list[Record]) -> str:
             row.append(f"**{text}**" if runs is not None and finals(runs).mean() == best else text)
         rows.append(_row(row))
     return "\n".join(rows)
+
+
+def stale_text(records: list[Record]) -> str | None:
+    """The table's cells marked :data:`STALE_MARK`, each with how its runs' config differs from what the cell
+    trains now (None when every record is current)."""
+    cells = group(records, "dataset", "column")
+    lines = []
+    for dataset in dataset_order(records):
+        for column in column_order(records):
+            differences = sorted({d for r in cells.get((dataset, column), ()) for d in stale_differences(r)})
+            if differences:
+                lines.append(f"- {dataset}, {column}: {', '.join(differences)}")
+    if not lines:
+        return None
+    return (f"{STALE_MARK} Stale: trained with another config than the cell trains with now (a default or a paper "
+            "setting changed since), so the next `omiga bench` of the suite trains it again:\n\n" + "\n".join(lines))
 
 
 def protocol_text(records: list[Record]) -> str:
@@ -667,7 +708,8 @@ def table_order(keys: Iterable[tuple[str, str]]) -> list[tuple[str, str]]:
 
 
 CELLS_TEXT = ("Cells: return of the final evaluation, mean ± std over seeds (sample std), the normalised score "
-              "(and the win rate, on SMAX) in parentheses; best mean return of a row in **bold**; `-`: no record.")
+              "(and the win rate, on SMAX) in parentheses; best mean return of a row in **bold**; `-`: no record; "
+              f"{STALE_MARK}: trained with an earlier config than the cell trains with now (listed under its table).")
 """How to read a :func:`results_table` cell (every generated table says it)."""
 
 
@@ -687,7 +729,8 @@ def table_section(suite: str, protocol: str, records: list[Record], out_dir: Pat
     """One table's section of the README; writes its figures under ``out_dir/<suite>-<protocol>/``."""
     folder = f"{suite}-{protocol}".replace("/", "_")
     parts = [f"## {suite} ({protocol} protocol)", protocol_text(records), results_table(records)]
-    parts += [t for t in (settings_text(records), paper_settings_text(records), published_table(records)) if t]
+    parts += [t for t in (stale_text(records), settings_text(records), paper_settings_text(records),
+                          published_table(records)) if t]
     lines, metric = alpha_lines(records)
     if lines:
         figures.save_figure(figures.alpha_figure(f"{folder}: final {metric} against alpha", lines, metric),

@@ -65,6 +65,31 @@ def dataset_slug(dataset: str) -> str:
     return Path(dataset).stem if dataset.endswith((".h5", ".hdf5")) or "/" in dataset else dataset
 
 
+def trained_config(algo: str, dataset: str, overrides: dict[str, Any]) -> dict[str, Any]:
+    """The config ``algo`` trains with on ``dataset`` given ``overrides``, as a dict: the algorithm's registered
+    defaults, the paper's settings for the dataset (as train() applies them) and the overrides, validated; its
+    compute_dtype as asked ('auto' stays 'auto', the same on every machine)."""
+    from omiga.train.run import dataset_defaults   # the paper's per-dataset settings, as train() applies them
+
+    used = {**dataclasses.asdict(make_config(algo, **overrides)), **dataset_defaults(dataset, algo, overrides)}
+    if "compute_dtype" in used:
+        used["compute_dtype"] = requested_compute_dtype(algo, overrides)
+    return used
+
+
+def config_differences(algo: str, dataset: str, overrides: dict[str, Any], recorded: dict[str, Any],
+                       discrete: bool = False) -> list[str]:
+    """Where a run's recorded ``algo_config`` is not what ``algo`` with ``overrides`` trains on ``dataset`` now,
+    e.g. ``alpha 10.0 (now 1.0)`` for a paper setting that came later. A field the record lacks was added since:
+    it counts only where its config declares (``BEHAVIOUR_BEFORE``) that the record trained otherwise than the
+    field's value now. An 'auto' compute dtype (either dtype is one) does not count, nor, for a record on
+    ``discrete`` actions, a field that only continuous policies use (``CONTINUOUS_ONLY``)."""
+    now = json.loads(json.dumps(trained_config(algo, dataset, overrides)))
+    recorded = recorded_config(algorithm_entry(algo).config, recorded, discrete)
+    return [f"{k} {recorded[k]} (now {now[k]})" for k in now
+            if k in recorded and recorded[k] != now[k] and not (k == "compute_dtype" and now[k] == "auto")]
+
+
 @dataclass(frozen=True)
 class Cell:
     """One algorithm on one dataset with one set of overrides, under one protocol."""
@@ -86,27 +111,12 @@ class Cell:
         return f"{dataset_slug(self.dataset)}/{name}".replace(" ", "")
 
     def trained_config(self) -> dict[str, Any]:
-        """The config the cell trains with, as a dict: the algorithm's registered defaults, the paper's settings for
-        the dataset (as train() applies them) and the cell's overrides, validated; its compute_dtype as asked
-        ('auto' stays 'auto', the same on every machine)."""
-        from omiga.train.run import dataset_defaults   # the paper's per-dataset settings, as train() applies them
-
-        overrides = dict(self.overrides)
-        used = {**dataclasses.asdict(make_config(self.algo, **overrides)), **dataset_defaults(self.dataset, self.algo, overrides)}
-        if "compute_dtype" in used:
-            used["compute_dtype"] = requested_compute_dtype(self.algo, overrides)
-        return used
+        """The config the cell trains with (:func:`trained_config`)."""
+        return trained_config(self.algo, self.dataset, dict(self.overrides))
 
     def config_differences(self, recorded: dict[str, Any], discrete: bool = False) -> list[str]:
-        """Where a run's recorded ``algo_config`` is not what the cell trains now, e.g. ``alpha 10.0 (now 1.0)``
-        for a paper setting that came later. A field the record lacks was added since: it counts only where its
-        config declares (``BEHAVIOUR_BEFORE``) that the record trained otherwise than the field's value now. An
-        'auto' compute dtype (either dtype is one) does not count, nor, for a record on ``discrete`` actions, a
-        field that only continuous policies use (``CONTINUOUS_ONLY``)."""
-        now = json.loads(json.dumps(self.trained_config()))
-        recorded = recorded_config(algorithm_entry(self.algo).config, recorded, discrete)
-        return [f"{k} {recorded[k]} (now {now[k]})" for k in now
-                if k in recorded and recorded[k] != now[k] and not (k == "compute_dtype" and now[k] == "auto")]
+        """Where a run's recorded ``algo_config`` is not what the cell trains now (:func:`config_differences`)."""
+        return config_differences(self.algo, self.dataset, dict(self.overrides), recorded, discrete)
 
     @property
     def run_key(self) -> str:
