@@ -424,6 +424,7 @@ def test_cells_trained_with_an_earlier_config_are_marked_and_listed_under_their_
     assert cells["omiga"].endswith(f" {report.STALE_MARK}") and report.STALE_MARK not in cells["bc"]
     assert report.stale_text(mixed).endswith(
         "\n\n- hopper-3x1-medium-lite, omiga: policy_distribution tanh-gaussian (now gaussian)")
+    assert report.ablation_bars(mixed)[2] == {"bc": [False], "omiga": [True]}  # hatched in the ablation figure
     assert report.stale_text(report.prepare(current)) is None
     assert report.STALE_MARK not in report.results_table(report.prepare(current))
     renamed = {**current[0], "overrides": {"no_such_field": 1}, "cell": "hopper-3x1-medium-lite/omiga+no_such_field=1"}

@@ -64,8 +64,9 @@ def alpha_figure(title: str, lines: dict[str, list[tuple[float, float, float]]],
 
 
 def ablation_figure(title: str, datasets: Sequence[str], bars: dict[str, list[tuple[float, float] | None]],
-                    ylabel: str) -> Figure:
-    """Grouped bars: per dataset one bar per column (mean, seed std as error bar); None leaves a gap."""
+                    ylabel: str, stale: dict[str, list[bool]] | None = None) -> Figure:
+    """Grouped bars: per dataset one bar per column (mean, seed std as error bar); None leaves a gap. A bar that
+    ``stale`` flags (trained with an earlier config than its cell trains with now) is hatched."""
     fig = Figure(layout="constrained", figsize=(max(6.4, 1.6 * len(datasets)), 4.0))
     ax = fig.subplots()
     width = 0.8 / max(len(bars), 1)
@@ -73,7 +74,12 @@ def ablation_figure(title: str, datasets: Sequence[str], bars: dict[str, list[tu
     for i, (name, values) in enumerate(bars.items()):
         means = [v[0] if v else np.nan for v in values]
         stds = [v[1] if v else np.nan for v in values]
-        ax.bar(x + (i - (len(bars) - 1) / 2) * width, means, width, yerr=stds, capsize=3, label=name)
+        at = x + (i - (len(bars) - 1) / 2) * width
+        ax.bar(at, means, width, yerr=stds, capsize=3, label=name)
+        hatched = [m if flag else np.nan for m, flag in zip(means, (stale or {}).get(name, [False] * len(means)))]
+        ax.bar(at, hatched, width, color="none", hatch="//", edgecolor="white", linewidth=0)  # over the stale bars
+    if any(flag for flags in (stale or {}).values() for flag in flags):
+        ax.bar(np.nan, np.nan, color="lightgrey", hatch="//", edgecolor="white", label="hatched: stale (earlier config)")
     ax.set_xticks(x, datasets, rotation=20, ha="right", fontsize="small")
     ax.set(title=title, ylabel=f"final {ylabel} (mean ± std over seeds)")
     ax.grid(alpha=0.3, axis="y")

@@ -412,13 +412,16 @@ def alpha_lines(records: list[Record]) -> tuple[dict[str, list[tuple[float, floa
     return lines, metric
 
 
-def ablation_bars(records: list[Record]) -> tuple[list[str], dict[str, list[tuple[float, float] | None]]]:
-    """Datasets and, per column, the (mean, std over seeds) of the final :func:`score_metric` on each dataset."""
+def ablation_bars(records: list[Record]) -> tuple[list[str], dict[str, list[tuple[float, float] | None]],
+                                                  dict[str, list[bool]]]:
+    """Datasets; per column, the (mean, std over seeds) of the final :func:`score_metric` on each dataset; per
+    column, whether each of those cells is stale (:func:`stale_differences`)."""
     key, _ = score_metric(records)
     cells = group(records, "dataset", "column")
-    datasets = dataset_order(records)
-    return datasets, {c: [mean_std(finals(cells[d, c], key)) if (d, c) in cells else None for d in datasets]
-                      for c in column_order(records)}
+    datasets, columns = dataset_order(records), column_order(records)
+    bars = {c: [mean_std(finals(cells[d, c], key)) if (d, c) in cells else None for d in datasets] for c in columns}
+    stale = {c: [any(stale_differences(r) for r in cells.get((d, c), ())) for d in datasets] for c in columns}
+    return datasets, bars, stale
 
 
 # ------------------------------------------------------------------------------------------- tests
@@ -737,8 +740,8 @@ def table_section(suite: str, protocol: str, records: list[Record], out_dir: Pat
                             out_dir / folder / "alpha.png")
         parts += ["### Alpha", f"![alpha]({folder}/alpha.png)"]
     if suite == ABLATION_SUITE:
-        datasets, bars = ablation_bars(records)
-        figure = figures.ablation_figure(f"{folder}: ablation of w", datasets, bars, score_metric(records)[1])
+        datasets, bars, stale = ablation_bars(records)
+        figure = figures.ablation_figure(f"{folder}: ablation of w", datasets, bars, score_metric(records)[1], stale)
         figures.save_figure(figure, out_dir / folder / "ablation.png")
         parts += ["### Ablation of w", f"![ablation]({folder}/ablation.png)"]
     versus = omiga_against_data_and_bc(records)
