@@ -795,7 +795,8 @@ def curves_text(records: list[Record], out_dir: Path, folder: str) -> str:
     cells = group(records, "dataset", "column")
     embeds = []
     for dataset in dataset_order(records):
-        curves = {c: curve(cells[dataset, c]) for c in column_order(records) if (dataset, c) in cells}
+        curves = {c + (f" {STALE_MARK} stale" if any(stale_differences(r) for r in cells[dataset, c]) else ""):
+                  curve(cells[dataset, c]) for c in column_order(records) if (dataset, c) in cells}
         behaviour = next(r for r in records if r["dataset"] == dataset)["behaviour_return"]["mean"]
         path = f"{folder}/curves/{dataset.replace('/', '_')}.png"
         figures.save_figure(figures.curves_figure(f"{dataset} ({folder})", curves, behaviour), out_dir / path)
