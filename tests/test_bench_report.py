@@ -266,6 +266,10 @@ def test_foreign_or_broken_files_stop_with_one_line_naming_them(tmp_path: Path) 
         with pytest.raises(OmigaInputError) as error:
             load_records([path.parent])
         assert str(path) in str(error.value) and "\n" not in str(error.value)
+    unknown = tmp_path / "c" / "seed0.json"
+    write_record(unknown, {**make_record("table1-mujoco", "hopper-3x1-medium-lite", "bc", 0), "algo": "my-algo"})
+    with pytest.raises(OmigaInputError, match=f"^{unknown}: a run of algorithm 'my-algo', which this omiga does not have"):
+        load_records([unknown.parent])
     with pytest.raises(OmigaInputError) as error:
         report_cli.read_speed([str(foreign)])
     assert str(error.value).startswith(f"{foreign}: not a speed benchmark record")

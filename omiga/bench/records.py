@@ -78,6 +78,11 @@ def read_record(path: str | Path) -> dict[str, Any]:
     missing = [k for k in REQUIRED if k not in record]
     if missing:
         raise OmigaInputError(path, f"run record lacks field(s) {', '.join(missing)}")
+    from omiga.algos import ALGORITHMS, ALIASES
+
+    if ALIASES.get(record["algo"], record["algo"]) not in ALGORITHMS:
+        raise OmigaInputError(path, f"a run of algorithm '{record['algo']}', which this omiga does not have "
+                                    f"(known: {', '.join(ALGORITHMS)})")
     return record
 
 
