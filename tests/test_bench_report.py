@@ -416,7 +416,7 @@ def test_committed_report_is_the_one_the_committed_records_generate(tmp_path: Pa
     assert (tmp_path / "marl_eval.json").read_bytes() == (committed / "marl_eval.json").read_bytes()
 
 
-def test_cells_trained_with_an_earlier_config_are_marked_and_listed_under_their_table() -> None:
+def test_cells_trained_with_an_earlier_config_are_marked_and_listed_under_their_table(tmp_path: Path) -> None:
     """A record from before a default changed (here the continuous policy, tanh-Gaussian before) is what the
     next sweep trains again: its cell carries the mark and the note under the table says how it differs."""
     current = [make_record("ablation-w", "hopper-3x1-medium-lite", "omiga", seed) for seed in SEEDS]
@@ -429,6 +429,11 @@ def test_cells_trained_with_an_earlier_config_are_marked_and_listed_under_their_
     assert report.stale_text(mixed).endswith(
         "\n\n- hopper-3x1-medium-lite, omiga: policy_distribution tanh-gaussian (now gaussian)")
     assert report.ablation_bars(mixed)[2] == {"bc": [False], "omiga": [True]}  # hatched in the ablation figure
+    two_datasets = report.prepare(mixed + [make_record("ablation-w", "ant-2x4-medium-lite", algo, seed)
+                                           for algo in ("bc", "omiga") for seed in SEEDS])
+    text = report._aggregates_of(two_datasets, tmp_path, "aggregates.png", "title", reps=20)
+    assert "1 of these 4 cells are stale" in text
+    assert "stale" not in report._aggregates_of(report.prepare(two_datasets[3:]), tmp_path, "a.png", "title", reps=20)
     assert report.stale_text(report.prepare(current)) is None
     assert report.STALE_MARK not in report.results_table(report.prepare(current))
     renamed = {**current[0], "overrides": {"no_such_field": 1}, "cell": "hopper-3x1-medium-lite/omiga+no_such_field=1"}

@@ -782,11 +782,15 @@ def _aggregates_of(records: list[Record], out_dir: Path, figure: str, title: str
                         out_dir / figure)
     skipped = (f"Left out, with scores on too few of the datasets (its count against the best-covered column's): "
                f"{', '.join(left_out)}. " if left_out else "")
+    cells = group(records, "dataset", "column")
+    stale = sum(any(stale_differences(r) for r in cells[d, c]) for d in datasets for c in matrices)
+    pooled = (f" {stale} of these {len(datasets) * len(matrices)} cells are stale ({STALE_MARK} in the table) and are "
+              "pooled with the current ones." if stale else "")
     return (skipped + f"Final normalised scores of the {len(datasets)} datasets where every column has them "
             f"({', '.join(datasets)}), each cell cut to its {n} lowest seeds ({n}: the fewest seeds of any of these "
             f"cells), as a [seeds x datasets] matrix per column. Aggregates from `rliable.metrics` (optimality gap "
             f"below 100); 95% CIs by stratified bootstrap (seeds resampled with replacement within each dataset, "
-            f"as rliable's `StratifiedBootstrap`; percentile intervals; {reps} replications, numpy seed 0).\n\n"
+            f"as rliable's `StratifiedBootstrap`; percentile intervals; {reps} replications, numpy seed 0).{pooled}\n\n"
             + intervals_table(estimates) + f"\n\n![aggregates]({figure})")
 
 
