@@ -117,6 +117,11 @@ def stale_differences(record: Record) -> tuple[str, ...]:
     return _stale_differences(*key)
 
 
+def is_stale(runs: Iterable[Record]) -> bool:
+    """Whether any of a cell's runs trained with an earlier config than the cell trains with now."""
+    return any(stale_differences(r) for r in runs)
+
+
 @cache
 def _stale_differences(algo: str, dataset: str, overrides: str, recorded: str, discrete: bool) -> tuple[str, ...]:
     from omiga.bench.suites import config_differences
@@ -234,7 +239,7 @@ def cell_text(runs: list[Record], expected: int) -> str:
         text += f" ({', '.join(extras)})"
     if len(runs) < expected:
         text += f" ({len(runs)} seed{'s' if len(runs) > 1 else ''})"
-    if any(stale_differences(r) for r in runs):
+    if is_stale(runs):
         text += f" {STALE_MARK}"
     return text
 
@@ -420,7 +425,7 @@ def ablation_bars(records: list[Record]) -> tuple[list[str], dict[str, list[tupl
     cells = group(records, "dataset", "column")
     datasets, columns = dataset_order(records), column_order(records)
     bars = {c: [mean_std(finals(cells[d, c], key)) if (d, c) in cells else None for d in datasets] for c in columns}
-    stale = {c: [any(stale_differences(r) for r in cells.get((d, c), ())) for d in datasets] for c in columns}
+    stale = {c: [is_stale(cells.get((d, c), ())) for d in datasets] for c in columns}
     return datasets, bars, stale
 
 
@@ -783,7 +788,7 @@ def _aggregates_of(records: list[Record], out_dir: Path, figure: str, title: str
     skipped = (f"Left out, with scores on too few of the datasets (its count against the best-covered column's): "
                f"{', '.join(left_out)}. " if left_out else "")
     cells = group(records, "dataset", "column")
-    stale = sum(any(stale_differences(r) for r in cells[d, c]) for d in datasets for c in matrices)
+    stale = sum(is_stale(cells[d, c]) for d in datasets for c in matrices)
     pooled = (f" {stale} of these {len(datasets) * len(matrices)} cells are stale ({STALE_MARK} in the table) and are "
               "pooled with the current ones." if stale else "")
     return (skipped + f"Final normalised scores of the {len(datasets)} datasets where every column has them "
@@ -799,7 +804,7 @@ def curves_text(records: list[Record], out_dir: Path, folder: str) -> str:
     cells = group(records, "dataset", "column")
     embeds = []
     for dataset in dataset_order(records):
-        curves = {c + (f" {STALE_MARK} stale" if any(stale_differences(r) for r in cells[dataset, c]) else ""):
+        curves = {c + (f" {STALE_MARK} stale" if is_stale(cells[dataset, c]) else ""):
                   curve(cells[dataset, c]) for c in column_order(records) if (dataset, c) in cells}
         behaviour = next(r for r in records if r["dataset"] == dataset)["behaviour_return"]["mean"]
         path = f"{folder}/curves/{dataset.replace('/', '_')}.png"
