@@ -408,7 +408,7 @@ def test_a_record_trained_with_another_config_is_stale_and_trains_again(tmp_path
     config = json.loads(json.dumps({**cell.trained_config(), "compute_dtype": "bfloat16"}))
     path = record_path(tmp_path, "stale", "custom", cell.slug, 0)
     path.parent.mkdir(parents=True)
-    record = {**{k: None for k in REQUIRED}, "schema": "omiga.run/1", "final": {"step": 100}}
+    record = {**{k: None for k in REQUIRED}, "schema": "omiga.run/1", "algo": "omiga", "final": {"step": 100}}
     path.write_text(json.dumps({**record, "algo_config": config}))
     assert is_recorded(tmp_path, "stale", "custom", cell)
     path.write_text(json.dumps({**record, "algo_config": {**config, "alpha": 10.0}}))
