@@ -67,6 +67,7 @@ def ablation_figure(title: str, datasets: Sequence[str], bars: dict[str, list[tu
                     ylabel: str, stale: dict[str, list[bool]] | None = None) -> Figure:
     """Grouped bars: per dataset one bar per column (mean, seed std as error bar); None leaves a gap. A bar that
     ``stale`` flags (trained with an earlier config than its cell trains with now) is hatched."""
+    stale = stale or {}
     fig = Figure(layout="constrained", figsize=(max(6.4, 1.6 * len(datasets)), 4.0))
     ax = fig.subplots()
     width = 0.8 / max(len(bars), 1)
@@ -76,9 +77,9 @@ def ablation_figure(title: str, datasets: Sequence[str], bars: dict[str, list[tu
         stds = [v[1] if v else np.nan for v in values]
         at = x + (i - (len(bars) - 1) / 2) * width
         ax.bar(at, means, width, yerr=stds, capsize=3, label=name)
-        hatched = [m if flag else np.nan for m, flag in zip(means, (stale or {}).get(name, [False] * len(means)))]
+        hatched = [m if flag else np.nan for m, flag in zip(means, stale.get(name, [False] * len(means)))]
         ax.bar(at, hatched, width, color="none", hatch="//", edgecolor="white", linewidth=0)  # over the stale bars
-    if any(flag for flags in (stale or {}).values() for flag in flags):
+    if any(flag for flags in stale.values() for flag in flags):
         ax.bar(np.nan, np.nan, color="lightgrey", hatch="//", edgecolor="white", label="hatched: stale (earlier config)")
     ax.set_xticks(x, datasets, rotation=20, ha="right", fontsize="small")
     ax.set(title=title, ylabel=f"final {ylabel} (mean ± std over seeds)")

@@ -126,9 +126,8 @@ def is_stale(runs: Iterable[Record]) -> bool:
 def _stale_differences(algo: str, dataset: str, overrides: str, recorded: str, discrete: bool) -> tuple[str, ...]:
     from omiga.bench.suites import config_differences
 
-    given = {k: tuple(v) if isinstance(v, list) else v for k, v in json.loads(overrides).items()}
-    try:
-        return tuple(config_differences(algo, dataset, given, json.loads(recorded), discrete))
+    try:  # make_config takes a JSON list for a tuple field as it is
+        return tuple(config_differences(algo, dataset, json.loads(overrides), json.loads(recorded), discrete))
     except OmigaInputError as error:  # an override the algorithm no longer takes, or a value now out of range
         return (f"overrides no longer valid ({error})",)
 
