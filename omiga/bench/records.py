@@ -86,6 +86,14 @@ def read_record(path: str | Path) -> dict[str, Any]:
     return record
 
 
+def trained_algo_config(record: dict[str, Any]) -> tuple[dict[str, Any], bool]:
+    """The algorithm config a record's run trained with, as recorded ({} in a record from before configs were
+    recorded), and whether its agents act discretely (its env family), which decides the fields that apply."""
+    from omiga.envs import DISCRETE_ENV_FAMILIES
+
+    return record.get("algo_config") or {}, record.get("env") in DISCRETE_ENV_FAMILIES
+
+
 def load_records(paths: Iterable[str | Path]) -> list[dict[str, Any]]:
     """Every run record under the given files or folders (folders are searched for ``seed<k>.json``)."""
     records: list[dict[str, Any]] = []

@@ -32,6 +32,7 @@ import scipy.stats
 from rliable import metrics
 
 from omiga.bench import figures
+from omiga.bench.records import trained_algo_config
 from omiga.bench.speed_tables import algorithm_speed_table, eval_speed_table, seeds_batch_table, speed_table
 from omiga.errors import OmigaInputError
 from omiga.fileio import write_atomic
@@ -110,11 +111,9 @@ def stale_differences(record: Record) -> tuple[str, ...]:
     """How the config ``record`` trained with differs from what its algorithm, dataset and overrides train now
     (:func:`omiga.bench.suites.config_differences`), e.g. ``policy_distribution tanh-gaussian (now gaussian)``;
     empty where it is current. ``omiga bench`` trains a cell with such records again."""
-    from omiga.envs import DISCRETE_ENV_FAMILIES
-
-    key = (record["algo"], str(record["dataset"]), json.dumps(record["overrides"], sort_keys=True),
-           json.dumps(record.get("algo_config") or {}, sort_keys=True), record.get("env") in DISCRETE_ENV_FAMILIES)
-    return _stale_differences(*key)
+    config, discrete = trained_algo_config(record)
+    return _stale_differences(record["algo"], str(record["dataset"]), json.dumps(record["overrides"], sort_keys=True),
+                              json.dumps(config, sort_keys=True), discrete)
 
 
 def is_stale(runs: Iterable[Record]) -> bool:
@@ -315,13 +314,12 @@ def policy_text(records: list[Record]) -> str:
     and algorithms without the field."""
     from omiga.algos import algorithm_entry
     from omiga.algos.base import recorded_config
-    from omiga.envs import DISCRETE_ENV_FAMILIES
 
     def distribution(r: Record) -> str | None:
         config = algorithm_entry(r["algo"]).config
         if "policy_distribution" not in config.__dataclass_fields__:
             return None
-        trained = recorded_config(config, r.get("algo_config") or {}, r.get("env") in DISCRETE_ENV_FAMILIES)
+        trained = recorded_config(config, *trained_algo_config(r))
         return trained.get("policy_distribution")
 
     return _per_column_text(records, distribution, "Continuous policies: {} in every run that has one.",

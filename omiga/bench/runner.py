@@ -37,9 +37,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from omiga.bench.records import code_version, read_record, record_path, write_record
+from omiga.bench.records import code_version, read_record, record_path, trained_algo_config, write_record
 from omiga.bench.suites import Cell, Suite
-from omiga.envs import DISCRETE_ENV_FAMILIES
 from omiga.errors import OmigaInputError
 from omiga.fileio import write_atomic
 from omiga.progress import progress_bar
@@ -89,7 +88,7 @@ def _recorded_state(records_dir: str | Path, suite: str, protocol: str, cell: Ce
             return "missing"
         if record["final"]["step"] != cell.protocol.steps:
             return "missing"
-        differences.update(cell.config_differences(record.get("algo_config") or {}, discrete=record.get("env") in DISCRETE_ENV_FAMILIES))
+        differences.update(cell.config_differences(*trained_algo_config(record)))
     return f"stale: recorded with {', '.join(sorted(differences))}" if differences else "done"
 
 
