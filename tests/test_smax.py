@@ -68,6 +68,8 @@ def test_final_rows_inactive_copies_and_limits():
     env = SmaxVecEnv("6h_vs_8z", num_envs=3, episode_limit=5)
     assert env.spec.episode_limit == 5 and env.spec.discrete and env.spec.num_agents == 6
     obs, state, avail = env.reset(0)
+    types = lambda tree: jax.tree.map(lambda x: (x.shape, x.dtype, x.weak_type), tree)
+    fresh = types(env._env_state)
     rng = np.random.default_rng(1)
     active = np.array([True, False, True])
     age = np.zeros(3, int)   # steps since each copy's episode began
@@ -88,6 +90,8 @@ def test_final_rows_inactive_copies_and_limits():
         age[ended] = 0
         obs, state, avail = result.obs, result.state, result.avail
     assert truncations >= 2
+    # a fresh state is typed as every later one (JaxMARL's initial state is not), so the jitted step traces once
+    assert types(env._env_state) == fresh
     assert make_vec_env("smax", "6h_vs_8z", "", 1, None, None).spec.episode_limit == MAPS["6h_vs_8z"].episode_limit
 
 

@@ -484,6 +484,18 @@ def _runner_template(task, net: SmaxActorCritic, cfg: SmaxPPOConfig, optimiser, 
     return runner
 
 
+@cache
+def _training_programs(map_name: str, cfg: SmaxPPOConfig, total_updates: int):
+    """(task, net, jitted update, optimiser) of a run, built once per process for each map, config and length
+    (tracing the update, a whole rollout of SMAX steps, takes tens of seconds; a resumed run reuses it)."""
+    from omiga.envs.smax import SmaxTask
+
+    task = SmaxTask(map_name)
+    net = SmaxActorCritic(task.spec.num_agents, task.spec.action_dim, cfg.actor_hidden, cfg.critic_hidden,
+                          gru_hidden=cfg.gru_hidden if cfg.actor == "gru" else None)
+    return (task, net, *make_update(task, net, cfg, total_updates))
+
+
 def train(task_name: str, out: str | Path, steps: int, config: SmaxPPOConfig | None = None, resume: bool = False,
           quiet: bool = False, resume_overrides: dict[str, Any] | None = None) -> dict[str, Any]:
     """Train MAPPO on ``smax-<map>`` for ``steps`` environment steps in total (rounded up to whole updates),
@@ -492,20 +504,14 @@ def train(task_name: str, out: str | Path, steps: int, config: SmaxPPOConfig | N
     import jax
     from flax import serialization
 
-    from omiga.envs.smax import SmaxTask
-
     map_name = smax_map_of(task_name)
     out, ckpt_path, raw, cfg = open_run(out, task_name, SmaxPPOConfig, config, resume, resume_overrides)
     out.mkdir(parents=True, exist_ok=True)
     (out / "policies").mkdir(exist_ok=True)
 
-    task = SmaxTask(map_name)
-    spec = task.spec
-    net = SmaxActorCritic(spec.num_agents, spec.action_dim, cfg.actor_hidden, cfg.critic_hidden,
-                          gru_hidden=cfg.gru_hidden if cfg.actor == "gru" else None)
     per_update = cfg.num_envs * cfg.rollout_len
-    total_updates = -(-steps // per_update)
-    update, optimiser = make_update(task, net, cfg, total_updates)
+    task, net, update, optimiser = _training_programs(map_name, cfg, -(-steps // per_update))
+    spec = task.spec
     runner = _runner_template(task, net, cfg, optimiser, jax.random.PRNGKey(cfg.seed))
     step = 0
     recent: dict[str, list[float]] = {"return": [], "win": []}   # per-update figures of the last updates

@@ -34,9 +34,9 @@ from __future__ import annotations
 import contextlib
 import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cache, cached_property
 from typing import Any, NamedTuple
 
 import jax
@@ -191,6 +191,9 @@ class SmaxTask:
 
     def reset(self, key: jax.Array) -> tuple[Any, TaskView]:
         obs, env_state = self.env.reset(key)
+        # JaxMARL's initial enemy-policy state holds a Python int (a weakly typed int32) where every later state
+        # holds a strong one: a jitted step would be traced twice, once for a fresh state and once for the rest.
+        env_state = jax.tree.map(lambda x: jax.lax.convert_element_type(x, x.dtype), env_state)
         return env_state, self._view(obs, env_state)
 
     def step(self, key: jax.Array, env_state: Any, actions: jax.Array) -> TaskStep:
@@ -220,6 +223,28 @@ def copy_keys(seeds: Sequence[int]) -> jax.Array:
     return jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds, jnp.uint32))
 
 
+@cache
+def _vec_programs(map_name: str, episode_limit: int | None) -> tuple[SmaxTask, Callable[..., Any], Callable[..., Any]]:
+    """(task, jitted vmapped reset, jitted vmapped step) of a map, shared by every :class:`SmaxVecEnv` of it:
+    tracing SMAX's step takes seconds, and evaluations and rollouts make a new environment each."""
+    task = SmaxTask(map_name, episode_limit)
+
+    def reset_copy(key: jax.Array):
+        key, reset_key = jax.random.split(key)
+        env_state, view = task.reset(reset_key)
+        return key, env_state, view
+
+    def step_copy(key: jax.Array, env_state: Any, view: TaskView, actions: jax.Array, active: jax.Array):
+        next_key, step_key = jax.random.split(key)
+        out = task.step(step_key, env_state, actions)
+        keep = lambda new, old: jax.tree.map(lambda x, y: jax.lax.select(active, x, y), new, old)
+        return (keep(next_key, key), keep(out.env_state, env_state), keep(out.view, view),
+                jnp.where(active, out.reward, 0.0), out.terminal & active, out.truncated & active,
+                out.won & active, keep(out.final_view, view))
+
+    return task, jax.jit(jax.vmap(reset_copy)), jax.jit(jax.vmap(step_copy))
+
+
 class SmaxVecEnv:
     """E auto-resetting copies of a SMAX map (see :class:`omiga.envs.base.VecEnv`).
 
@@ -230,25 +255,10 @@ class SmaxVecEnv:
     def __init__(self, map_name: str, num_envs: int = 1, episode_limit: int | None = None):
         if num_envs < 1:
             raise OmigaInputError("num_envs", f"must be >= 1, got {num_envs}")
-        self.task = SmaxTask(map_name, episode_limit)
+        self.task, self._reset, self._step = _vec_programs(map_name, episode_limit)
         self.spec = self.task.spec
         self.num_envs = num_envs
-        self._reset = jax.jit(jax.vmap(self._reset_copy))
-        self._step = jax.jit(jax.vmap(self._step_copy))
         self._keys = self._env_state = self._view = None
-
-    def _reset_copy(self, key: jax.Array):
-        key, reset_key = jax.random.split(key)
-        env_state, view = self.task.reset(reset_key)
-        return key, env_state, view
-
-    def _step_copy(self, key: jax.Array, env_state: Any, view: TaskView, actions: jax.Array, active: jax.Array):
-        next_key, step_key = jax.random.split(key)
-        out = self.task.step(step_key, env_state, actions)
-        keep = lambda new, old: jax.tree.map(lambda x, y: jax.lax.select(active, x, y), new, old)
-        return (keep(next_key, key), keep(out.env_state, env_state), keep(out.view, view),
-                jnp.where(active, out.reward, 0.0), out.terminal & active, out.truncated & active,
-                out.won & active, keep(out.final_view, view))
 
     def reset(self, seed: int | Sequence[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         seeds = [seed + e for e in range(self.num_envs)] if isinstance(seed, int) else list(seed)
@@ -276,4 +286,4 @@ class SmaxVecEnv:
 
 def smax_spec(map_name: str, episode_limit: int | None = None) -> EnvSpec:
     """The sizes of a SMAX map (no environment is stepped)."""
-    return SmaxTask(map_name, episode_limit).spec
+    return _vec_programs(map_name, episode_limit)[0].spec
