@@ -50,14 +50,16 @@ def blocks() -> dict[Path, dict[str, str]]:
     return out
 
 
-def write_readme(path: Path, generated: dict[str, str]) -> None:
+def rendered(path: Path, generated: dict[str, str]) -> str:
+    """The text of ``path`` with its generated blocks replaced by ``generated`` (a test checks the committed
+    files are already so)."""
     text = path.read_text()
     for name, table in generated.items():
         pattern = re.compile(rf"(<!-- generated:{name} -->\n)(?:.*?\n)?(<!-- /generated:{name} -->)", re.S)
         if not pattern.search(text):
             raise SystemExit(f"{path}: no '<!-- generated:{name} -->' block")
         text = pattern.sub(lambda m: m.group(1) + table + "\n" + m.group(2), text)
-    path.write_text(text)
+    return text
 
 
 def main() -> None:
@@ -66,7 +68,7 @@ def main() -> None:
     args = parser.parse_args()
     for path, generated in blocks().items():
         if args.write:
-            write_readme(path, generated)
+            path.write_text(rendered(path, generated))
         else:
             print("\n\n".join(generated.values()))
 

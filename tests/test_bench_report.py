@@ -5,6 +5,7 @@ and bad inputs stop with one line naming them."""
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import re
 from pathlib import Path
@@ -414,6 +415,18 @@ def test_committed_report_is_the_one_the_committed_records_generate(tmp_path: Pa
     committed = REPO / "results" / "report"
     assert readme.read_text() == (committed / "README.md").read_text(), "results/report is stale: run `make report`"
     assert (tmp_path / "marl_eval.json").read_bytes() == (committed / "marl_eval.json").read_bytes()
+
+
+def test_generated_doc_tables_are_the_ones_benchmarks_report_generates() -> None:
+    """The tables of benchmarks/README.md, docs/algorithms/README.md and docs/smax.md are generated from the
+    committed speed files and records by benchmarks/report.py, never edited by hand."""
+    spec = importlib.util.spec_from_file_location("benchmarks_report", REPO / "benchmarks" / "report.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    generated = module.blocks()
+    assert {path.name for path in generated} == {"README.md", "smax.md"} and len(generated) == 3
+    for path, blocks in generated.items():
+        assert module.rendered(path, blocks) == path.read_text(), f"{path} is stale: run benchmarks/report.py --write"
 
 
 def test_cells_trained_with_an_earlier_config_are_marked_and_listed_under_their_table(tmp_path: Path) -> None:
