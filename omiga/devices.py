@@ -2,9 +2,9 @@
 
 bf16 matmul inputs with float32 accumulation pay off where the hardware multiplies bf16 natively: CPUs with
 AMX or AVX512-BF16, NVIDIA GPUs of compute capability 8.0 and later (tensor cores), TPUs. Elsewhere XLA
-emulates bf16 and float32 is faster. benchmarks/README.md measures all three CPU kinds: OMIGA's bf16 update
-runs at 1.5-2.8x float32's on an AMX Xeon and 1.2-2.0x on an AVX512-BF16 EPYC (1 and 5 seeds), and at 0.6-0.8x on an AVX2
-EPYC.
+emulates bf16 and float32 is faster. benchmarks/README.md measures three CPU kinds: OMIGA's bf16 update runs
+at 1.5-2.8x float32's on an AMX Xeon, 1.2-2.0x on an AVX512-BF16 EPYC (1 and 5 seeds) and 0.6-0.8x on an
+AVX2 EPYC.
 """
 
 from __future__ import annotations
