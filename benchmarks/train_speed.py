@@ -49,6 +49,8 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from omiga.algos import ALGORITHMS, LearnerSpec, algorithm_entry, make_learner  # noqa: E402
+from omiga.devices import cpu_model, has_bf16_matrix_units  # noqa: E402
+from omiga.fileio import write_atomic  # noqa: E402
 from omiga.train.loop import init_states, make_train_chunk, seed_keys  # noqa: E402
 from omiga.train.sampler import DeviceData  # noqa: E402
 
@@ -325,29 +327,6 @@ def recorded_path(path: str | os.PathLike | None) -> str | None:
     return resolved.name
 
 
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor()
-
-
-def write_json_atomic(path: Path, payload: dict[str, Any]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(payload, f, indent=2)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def summary(values: list[float]) -> dict[str, Any]:
     return {"best": round(max(values), 1), "median": round(statistics.median(values), 1),
             "rounds": [round(v, 1) for v in values]}
@@ -528,7 +507,7 @@ def main(argv: list[str] | None = None) -> int:
         "git": git_commit(),
         "versions": {"python": platform.python_version(), "jax": jax.__version__, "jaxlib": jaxlib.__version__, "torch": torch_version if with_torch else None,
                      "numpy": np.__version__},
-        "machine": {"cpu": cpu_model(), "cpus": os.cpu_count(), "jax_devices": [str(d) for d in jax.devices()],
+        "machine": {"cpu": cpu_model(), "bf16_matrix_units": has_bf16_matrix_units(), "cpus": os.cpu_count(), "jax_devices": [str(d) for d in jax.devices()],
                     "torch_threads_measured": thread_counts if with_torch else None,
                     "compile_cache": recorded_path(args.cache_dir),
                     "env": {k: os.environ.get(k) for k in ("XLA_FLAGS", "OMP_WAIT_POLICY", "OMP_NUM_THREADS")},
@@ -556,7 +535,7 @@ def main(argv: list[str] | None = None) -> int:
                 config = jax_configs.get((s, d, 1))
                 if config is not None:
                     result["shapes"][s]["omiga"][d]["1"]["profile"] = profile_breakdown(config, args.seconds)
-    write_json_atomic(args.out, result)
+    write_atomic(args.out, (json.dumps(result, indent=2) + "\n").encode())
     print_table(result)
     print(f"wrote {args.out}")
     return 0

@@ -297,6 +297,19 @@ def test_a_speed_folder_gives_its_records_this_machine_first_then_other_machines
         report_cli.read_speed([str(tmp_path)])
 
 
+def test_the_header_names_each_device_once_and_speed_sections_say_whether_the_cpu_has_bf16_units() -> None:
+    epyc, xeon = ("cpu (cpu, AMD EPYC, no bf16 matrix units, 1 of 2 CPU cores)",
+                  "cpu (cpu, Intel(R) Xeon(R) Processor, bf16 matrix units, 1 of 2 CPU cores)")
+    records = [{**make_record("table1-mujoco", "hopper-3x1-medium-lite", "bc", 0), "device": f"{epyc}; {xeon}"},
+               {**make_record("table1-mujoco", "hopper-3x1-medium-lite", "bc", 1), "device": xeon}]
+    assert f"device {epyc}; {xeon}, finished" in report.header(records)   # a resumed cell's two, each once
+    speed = json.loads((REPO / "benchmarks" / "results" / "train_speed.json").read_text())
+    for recorded, said in ((True, "2 CPUs, bf16 matrix units, JAX"), (False, "2 CPUs, no bf16 matrix units, JAX"),
+                           (None, "2 CPUs, JAX")):
+        machine = {k: v for k, v in {**speed["machine"], "cpus": 2, "bf16_matrix_units": recorded}.items() if v is not None}
+        assert said in report.speed_section({"train_speed.json": {**speed, "machine": machine}})
+
+
 def parser() -> argparse.ArgumentParser:
     p = OneLineParser(prog="omiga")
     report_cli.register(p.add_subparsers(dest="command", required=True))

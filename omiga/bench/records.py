@@ -36,6 +36,8 @@ from omiga.errors import OmigaInputError
 from omiga.fileio import write_atomic
 
 SCHEMA = "omiga.run/1"
+DEVICES_SEPARATOR = "; "
+"""Between the devices of a record whose cell trained on more than one (resumed on another machine)."""
 REQUIRED = ("suite", "cell", "label", "algo", "dataset", "task", "quality", "seed", "evaluations", "final",
             "behaviour_return", "commit")
 _SEED_FILE = re.compile(r"^seed(\d+)\.json$")

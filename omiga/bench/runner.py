@@ -37,7 +37,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from omiga.bench.records import code_version, read_record, record_path, trained_algo_config, write_record
+from omiga.bench.records import (DEVICES_SEPARATOR, code_version, read_record, record_path, trained_algo_config,
+                                 write_record)
 from omiga.bench.suites import Cell, Suite
 from omiga.errors import OmigaInputError
 from omiga.fileio import write_atomic
@@ -177,7 +178,7 @@ def _devices_of(calls: list[dict[str, Any]]) -> str:
     """The devices a cell trained on, in the order of its calls (a run resumed on another machine names
     both); a folder whose calls predate the per-call device is taken to have trained here."""
     found = list(dict.fromkeys(c["device"] for c in calls if c.get("device")))
-    return "; ".join(found) if found else _device()
+    return DEVICES_SEPARATOR.join(found) if found else _device()
 
 
 def _dataset_identity(dataset: str, metadata: dict[str, Any]) -> tuple[str, str]:
