@@ -8,12 +8,14 @@ import json
 import jax
 import numpy as np
 import pytest
+from flax import serialization
 from helpers import make_synthetic_dataset, save_hopper_shaped_dataset
 
 from omiga.algos import make_learner
 from omiga.cli.main import main
 from omiga.data.format import load_dataset, save_dataset
 from omiga.train.fit import CHECKPOINT_NAME, TrainConfig, fit
+from omiga.train.run import load_policy
 from omiga.train.sampler import learner_spec, next_row_index, sample_batch, to_device
 
 SMALL = {"hidden": (16, 16), "mixer_hidden": 8}
@@ -107,6 +109,15 @@ def test_fit_refuses_to_overwrite_or_resume_a_different_run(tmp_path):
         fit(other, dataset, _config(tmp_path, "run", 200), resume=True)
     with pytest.raises(OmigaInputError, match="no checkpoint"):
         fit(learner, dataset, _config(tmp_path, "fresh", 100), resume=True)
+    # a checkpoint whose saved state does not fit the learner its run describes (here: edited to other layer
+    # sizes) is refused by name, although its state is restored into shapes, not into an initialised state
+    checkpoint = tmp_path / "run" / CHECKPOINT_NAME
+    payload = serialization.msgpack_restore(checkpoint.read_bytes())
+    run = json.loads(payload["run"])
+    run["algo_config"]["hidden"] = [8, 8]
+    checkpoint.write_bytes(serialization.msgpack_serialize({**payload, "run": json.dumps(run)}))
+    with pytest.raises(OmigaInputError, match=f"^{checkpoint}: checkpoint does not match this learner"):
+        load_policy(tmp_path / "run")
 
 
 def test_an_auto_dtype_run_resumes_in_the_dtype_it_started_with(tmp_path, monkeypatch):

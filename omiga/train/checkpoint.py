@@ -56,7 +56,8 @@ def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
 
 
 def restore_state(template: Any, state_dict: dict[str, Any], where: str | os.PathLike) -> Any:
-    """Fill ``template`` (a freshly initialised state with the same structure) from a saved state dict."""
+    """Fill ``template`` (a state of the same structure, or its shapes: :func:`omiga.train.loop.state_template`)
+    from a saved state dict."""
     try:
         restored = serialization.from_state_dict(template, state_dict)
         for saved, fresh in zip(jax.tree_util.tree_leaves(restored), jax.tree_util.tree_leaves(template)):

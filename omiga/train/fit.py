@@ -27,7 +27,7 @@ from omiga.progress import progress_bar
 from omiga.train.checkpoint import read_checkpoint, restore_state, save_checkpoint
 from omiga.train.evaluate import EvaluationResult, Evaluator
 from omiga.train.logger import RunLogger
-from omiga.train.loop import init_states, make_train_chunk, seed_keys
+from omiga.train.loop import init_states, make_train_chunk, seed_keys, state_template
 from omiga.train.sampler import to_device
 
 CHECKPOINT_NAME = "checkpoint.msgpack"
@@ -137,20 +137,21 @@ def fit(learner: Learner, dataset: MultiAgentDataset, config: TrainConfig, evalu
            "learner_spec": json_ready(dataclasses.asdict(learner.spec)),
            "train": json_ready(dataclasses.asdict(config)), **(run_info or {})}
     init_keys, train_keys = seed_keys(config.seeds)
-    states = init_states(learner, init_keys)
     step, history = 0, []
     if resume:
         if not checkpoint_path.exists():
             raise OmigaInputError(checkpoint_path, "cannot resume: no checkpoint in the run folder")
         saved = read_checkpoint(checkpoint_path)
         _check_resumable(saved["run"], run, checkpoint_path)
-        states = restore_state(states, saved["learner_state"], checkpoint_path)
+        states = restore_state(state_template(learner, init_keys), saved["learner_state"], checkpoint_path)
         train_keys = jax.numpy.asarray(saved["train_keys"])
         step, history = int(saved["step"]), saved["history"]
         if step > config.steps:
             raise OmigaInputError("--steps", f"checkpoint is at step {step}, beyond the requested {config.steps}")
     elif checkpoint_path.exists():
         raise OmigaInputError(out_dir, "run folder already holds a checkpoint: pass --resume to continue it or choose another --out")
+    else:
+        states = init_states(learner, init_keys)
 
     out_dir.mkdir(parents=True, exist_ok=True)
     logger = RunLogger(out_dir, list(config.seeds), resume_step=step if resume else None, tensorboard=config.tensorboard)

@@ -36,6 +36,12 @@ def init_states(learner: Learner, init_keys: jax.Array) -> Any:
     return _batched_init(learner)(init_keys)
 
 
+def state_template(learner: Learner, init_keys: jax.Array) -> Any:
+    """The shapes and dtypes of :func:`init_states`' result, traced but neither compiled nor run: what a
+    checkpoint is restored into (compiling a learner's init costs seconds, more than reading the checkpoint)."""
+    return jax.eval_shape(_batched_init(learner), init_keys)
+
+
 @functools.lru_cache(maxsize=16)
 def make_train_chunk(learner: Learner, batch_size: int, num_updates: int) -> TrainChunk:
     """A jitted ``(states, keys, data) -> (states, keys, mean_metrics)`` running ``num_updates`` steps per seed.

@@ -26,7 +26,7 @@ from omiga.errors import OmigaInputError
 from omiga.train.checkpoint import read_checkpoint, restore_state
 from omiga.train.evaluate import EvaluationResult, Evaluator
 from omiga.train.fit import CHECKPOINT_NAME, FitResult, TrainConfig, fit, resolve_obs_mode
-from omiga.train.loop import init_states, seed_keys
+from omiga.train.loop import seed_keys, state_template
 from omiga.train.sampler import learner_spec
 
 
@@ -135,7 +135,7 @@ def load_policy(checkpoint: str | Path) -> tuple[Any, Any, dict[str, Any]]:
     overrides = {k: tuple(v) if isinstance(v, list) else v for k, v in run["algo_config"].items()}
     learner = make_learner(run["algo"], LearnerSpec(**spec_fields), **overrides)
     init_keys, _ = seed_keys(run["train"]["seeds"])
-    states = restore_state(init_states(learner, init_keys), saved["learner_state"], path)
+    states = restore_state(state_template(learner, init_keys), saved["learner_state"], path)
     return learner, jax.vmap(learner.policy_params)(states), {**run, "step": saved["step"], "history": saved["history"]}
 
 
