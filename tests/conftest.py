@@ -2,16 +2,23 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from pathlib import Path
-from types import ModuleType
+import os
 
-import jax
-import pytest
+# XLA's CPU backend at LLVM optimisation level 0 compiles the suite's programs in about half the time, and the
+# suite's small networks run fast enough unoptimised; set before JAX starts its backend, and inherited by the
+# child processes the tests start (CLI runs, Ray workers). Training outside the tests keeps XLA's default.
+os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level=0".strip()
 
-from helpers import JAX_CACHE_DIR, make_synthetic_dataset
-from omiga.cli.main import main
-from omiga.data.format import MultiAgentDataset, save_dataset
+from collections.abc import Callable  # noqa: E402
+from pathlib import Path  # noqa: E402
+from types import ModuleType  # noqa: E402
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
+
+from helpers import JAX_CACHE_DIR, make_synthetic_dataset  # noqa: E402
+from omiga.cli.main import main  # noqa: E402
+from omiga.data.format import MultiAgentDataset, save_dataset  # noqa: E402
 
 # Most of the suite's time is XLA compiling, and many tests compile the same programs (every contract check
 # of an algorithm, both xdist workers): JAX's persistent compilation cache in the checkout's .cache/ turns
