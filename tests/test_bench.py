@@ -152,11 +152,15 @@ def test_a_suspended_stretch_does_not_stand_for_the_runs_speed(tmp_path):
 def test_a_call_keeps_its_wall_time_current_while_it_runs(tmp_path):
     path = tmp_path / WALL_FILE
     calls = [{"seconds": 7.0, "commit": "a", "device": "cpu (A)"}]
+    entered = time.perf_counter()
     with _timed_call(path, calls, {"commit": "b", "device": "cpu (B)"}, beat=0.05):
         assert json.loads(path.read_text())[-1]["seconds"] == 0.0   # written before the body runs
         time.sleep(0.5)
         beating = json.loads(path.read_text())   # what a kill -9 now would leave
-        assert beating[0] == calls[0] and beating[-1]["commit"] == "b" and 0.3 <= beating[-1]["seconds"] <= 0.5
+        # a beat at most 0.05 s old (0.2 s of slack for a loaded machine), never past the time spent inside
+        inside = time.perf_counter() - entered
+        assert beating[0] == calls[0] and beating[-1]["commit"] == "b"
+        assert inside - 0.25 <= beating[-1]["seconds"] <= round(inside, 2) + 0.01
     final = json.loads(path.read_text())
     assert len(final) == 2 and final == calls and final[-1]["seconds"] >= 0.5
     with pytest.raises(RuntimeError), _timed_call(path, calls, {"commit": "c", "device": "cpu (C)"}, beat=60):
