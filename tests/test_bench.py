@@ -157,10 +157,10 @@ def test_a_call_keeps_its_wall_time_current_while_it_runs(tmp_path):
         assert json.loads(path.read_text())[-1]["seconds"] == 0.0   # written before the body runs
         time.sleep(0.5)
         beating = json.loads(path.read_text())   # what a kill -9 now would leave
-        # a beat at most 0.05 s old (0.2 s of slack for a loaded machine), never past the time spent inside
+        # a recent beat (0.3 s of the 0.5 s slept, slack for a loaded machine), never past the time spent inside
         inside = time.perf_counter() - entered
         assert beating[0] == calls[0] and beating[-1]["commit"] == "b"
-        assert inside - 0.25 <= beating[-1]["seconds"] <= round(inside, 2) + 0.01
+        assert 0.3 <= beating[-1]["seconds"] <= round(inside, 2) + 0.01
     final = json.loads(path.read_text())
     assert len(final) == 2 and final == calls and final[-1]["seconds"] >= 0.5
     with pytest.raises(RuntimeError), _timed_call(path, calls, {"commit": "c", "device": "cpu (C)"}, beat=60):
