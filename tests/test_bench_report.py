@@ -455,6 +455,9 @@ def test_cells_trained_with_an_earlier_config_are_marked_and_listed_under_their_
     assert report.stale_text(mixed).endswith(
         "\n\n- hopper-3x1-medium-lite, omiga: policy_distribution tanh-gaussian (now gaussian)")
     assert report.ablation_bars(mixed)[2] == {"bc": [False], "omiga": [True]}  # hatched in the ablation figure
+    (versus,) = [line for line in report.omiga_against_data_and_bc(mixed).splitlines() if line.startswith("| hopper")]
+    omiga_cell, bc_cell = versus.strip("| ").split(" | ")[3:5]
+    assert omiga_cell.endswith(f" {report.STALE_MARK}") and report.STALE_MARK not in bc_cell
     two_datasets = report.prepare(mixed + [make_record("ablation-w", "ant-2x4-medium-lite", algo, seed)
                                            for algo in ("bc", "omiga") for seed in SEEDS])
     text = report._aggregates_of(two_datasets, tmp_path, "aggregates.png", "title", reps=20)
@@ -462,6 +465,8 @@ def test_cells_trained_with_an_earlier_config_are_marked_and_listed_under_their_
     assert "stale" not in report._aggregates_of(report.prepare(two_datasets[3:]), tmp_path, "a.png", "title", reps=20)
     assert report.stale_text(report.prepare(current)) is None
     assert report.STALE_MARK not in report.results_table(report.prepare(current))
+    current_versus = report.prepare(current + [make_record("ablation-w", "hopper-3x1-medium-lite", "bc", s) for s in SEEDS])
+    assert report.STALE_MARK not in report.omiga_against_data_and_bc(current_versus)
     renamed = {**current[0], "overrides": {"no_such_field": 1}, "cell": "hopper-3x1-medium-lite/omiga+no_such_field=1"}
     (difference,) = report.stale_differences(renamed)
     assert difference.startswith("overrides no longer valid (") and "no_such_field" in difference

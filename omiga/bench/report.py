@@ -448,8 +448,8 @@ def against(mean_difference: float, p: float, above: str, below: str, level: str
 # ------------------------------------------------------------------------------ OMIGA, its data and BC
 def omiga_against_data_and_bc(records: list[Record]) -> str | None:
     """Per dataset with both an ``omiga`` and a ``bc`` column (no overrides): whether OMIGA's final return is
-    above its data's mean episode return (one-sample t-test over seeds) and above BC's (Welch's t-test); None
-    when no dataset has both."""
+    above its data's mean episode return (one-sample t-test over seeds) and above BC's (Welch's t-test), each
+    side marked :data:`STALE_MARK` where stale; None when no dataset has both."""
     cells = group(records, "dataset", "column")
     rows = []
     for dataset in dataset_order(records):
@@ -460,14 +460,18 @@ def omiga_against_data_and_bc(records: list[Record]) -> str | None:
         p_data = float(scipy.stats.ttest_1samp(omiga, data).pvalue) if len(omiga) > 1 else float("nan")
         _, p_bc, _ = welch(omiga, bc)
         steps = cells[dataset, "omiga"][0]["final"]["step"]
-        rows.append(_row([dataset, f"{steps:,}", f"{data:.1f}", _pm(omiga), _pm(bc),
+        marked = {c: _pm(finals(cells[dataset, c])) + (f" {STALE_MARK}" if is_stale(cells[dataset, c]) else "")
+                  for c in ("omiga", "bc")}
+        rows.append(_row([dataset, f"{steps:,}", f"{data:.1f}", marked["omiga"], marked["bc"],
                           against(omiga.mean() - data, p_data, "above its data", "below its data", "level with its data"),
                           against(omiga.mean() - bc.mean(), p_bc, "above BC", "below BC", "level with BC")]))
     if not rows:
         return None
     return ("Final return per seed. Against the data: a one-sample t-test of OMIGA's seeds against the data's mean "
             "episode return; against BC: Welch's t-test. Two-sided, at p < "
-            f"{SIGNIFICANCE}; with 2 or 3 seeds only large differences show.\n\n"
+            f"{SIGNIFICANCE}; with 2 or 3 seeds only large differences show."
+            + (f" {STALE_MARK}: a stale cell, as in the table above; its comparison is with a config the suite no "
+               "longer trains." if any(STALE_MARK in row for row in rows) else "") + "\n\n"
             + "\n".join([_row(["dataset", "steps", "data", "OMIGA", "BC", "OMIGA vs data", "OMIGA vs BC"]),
                           "|---|---:|---:|---:|---:|---|---|", *rows]))
 
