@@ -461,7 +461,10 @@ def test_cells_trained_with_an_earlier_config_are_marked_and_listed_under_their_
     two_datasets = report.prepare(mixed + [make_record("ablation-w", "ant-2x4-medium-lite", algo, seed)
                                            for algo in ("bc", "omiga") for seed in SEEDS])
     text = report._aggregates_of(two_datasets, tmp_path, "aggregates.png", "title", reps=20)
-    assert "1 of these 4 cells are stale" in text
+    assert "1 of these 4 cells are stale" in text and "pooled with the current ones" in text
+    all_stale = report.prepare([{**r, "algo_config": {**r["algo_config"], "policy_distribution": "tanh-gaussian"}}
+                                for r in two_datasets if r["algo"] == "omiga"])
+    assert "All 2 of these cells are stale" in report._aggregates_of(all_stale, tmp_path, "s.png", "title", reps=20)
     assert "stale" not in report._aggregates_of(report.prepare(two_datasets[3:]), tmp_path, "a.png", "title", reps=20)
     assert report.stale_text(report.prepare(current)) is None
     assert report.STALE_MARK not in report.results_table(report.prepare(current))

@@ -793,9 +793,10 @@ def _aggregates_of(records: list[Record], out_dir: Path, figure: str, title: str
     skipped = (f"Left out, with scores on too few of the datasets (its count against the best-covered column's): "
                f"{', '.join(left_out)}. " if left_out else "")
     cells = group(records, "dataset", "column")
-    stale = sum(is_stale(cells[d, c]) for d in datasets for c in matrices)
-    pooled = (f" {stale} of these {len(datasets) * len(matrices)} cells are stale ({STALE_MARK} in the table) and are "
-              "pooled with the current ones." if stale else "")
+    stale, total = sum(is_stale(cells[d, c]) for d in datasets for c in matrices), len(datasets) * len(matrices)
+    pooled = ("" if not stale else f" All {total} of these cells are stale ({STALE_MARK} in the table)." if stale == total
+              else f" {stale} of these {total} cells are stale ({STALE_MARK} in the table) and are pooled with the "
+              "current ones.")
     return (skipped + f"Final normalised scores of the {len(datasets)} datasets where every column has them "
             f"({', '.join(datasets)}), each cell cut to its {n} lowest seeds ({n}: the fewest seeds of any of these "
             f"cells), as a [seeds x datasets] matrix per column. Aggregates from `rliable.metrics` (optimality gap "
