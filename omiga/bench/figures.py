@@ -6,13 +6,14 @@ pyplot state, no interactive backend, nothing shared between figures or with a c
 
 from __future__ import annotations
 
-import os
-import tempfile
+import io
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 from matplotlib.figure import Figure
+
+from omiga.fileio import write_atomic
 
 Curve = tuple[np.ndarray, np.ndarray, np.ndarray]
 """(evaluation steps, mean over seeds, std over seeds)."""
@@ -21,16 +22,10 @@ Estimate = tuple[float, float, float]
 
 
 def save_figure(fig: Figure, path: Path) -> None:
-    """Save ``fig`` as a PNG at ``path`` through a temporary file and a rename (no reader sees half a file)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    """Save ``fig`` as a PNG at ``path`` atomically (:func:`omiga.fileio.write_atomic`: no reader sees half a file)."""
+    png = io.BytesIO()
+    fig.savefig(png, format="png", dpi=110, bbox_inches="tight")
+    write_atomic(path, png.getvalue())
 
 
 def curves_figure(title: str, curves: dict[str, Curve], behaviour: float | None) -> Figure:
