@@ -460,8 +460,8 @@ def omiga_against_data_and_bc(records: list[Record]) -> str | None:
         p_data = float(scipy.stats.ttest_1samp(omiga, data).pvalue) if len(omiga) > 1 else float("nan")
         _, p_bc, _ = welch(omiga, bc)
         steps = cells[dataset, "omiga"][0]["final"]["step"]
-        marked = {c: _pm(finals(cells[dataset, c])) + (f" {STALE_MARK}" if is_stale(cells[dataset, c]) else "")
-                  for c in ("omiga", "bc")}
+        marked = {c: _pm(values) + (f" {STALE_MARK}" if is_stale(cells[dataset, c]) else "")
+                  for c, values in (("omiga", omiga), ("bc", bc))}
         rows.append(_row([dataset, f"{steps:,}", f"{data:.1f}", marked["omiga"], marked["bc"],
                           against(omiga.mean() - data, p_data, "above its data", "below its data", "level with its data"),
                           against(omiga.mean() - bc.mean(), p_bc, "above BC", "below BC", "level with BC")]))
