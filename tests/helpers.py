@@ -8,8 +8,11 @@ from pathlib import Path
 from typing import Any
 
 import h5py
+import jax.numpy as jnp
 import numpy as np
 
+from omiga.algos import LearnerSpec
+from omiga.algos.base import Batch
 from omiga.data.format import DatasetMetadata, MultiAgentDataset
 
 JAX_CACHE_DIR = Path(__file__).resolve().parents[1] / ".cache" / "jax-compilation"
@@ -76,6 +79,47 @@ def make_synthetic_dataset(num_agents: int = 3, discrete: bool = False, episodes
         final_obs=observations(E), obs_sizes=obs_sizes, action_sizes=action_sizes, metadata=metadata,
         avail=avail, final_avail=final_avail,
     )
+
+
+def random_batch(spec: LearnerSpec, rows: int, seed: int, *, next_actions: bool = False) -> Batch:
+    """A minibatch of random rows shaped for ``spec``, as :func:`omiga.train.sampler.sample_batch` would give it.
+
+    Rows are 70% inside an episode, 20% terminal and 10% truncated (no data action follows; that matters only
+    with ``next_actions``, which adds the next row's action and ``next_actions_valid`` for in-sample methods).
+    Continuous actions lie in (-1, 1) and are zero on each agent's padded dimensions. Discrete actions are
+    drawn among each agent's real actions; about 60% of the real actions are available, always including the
+    data's own (and action 0 in ``next_avail`` when no next action is given), never a padded one.
+    """
+    rng = np.random.default_rng(seed)
+    n = spec.num_agents
+    normal = lambda *shape: jnp.asarray(rng.normal(size=shape), jnp.float32)
+    kind = rng.choice(3, size=rows, p=[0.7, 0.2, 0.1])  # inside, terminal, truncated
+    fields: dict[str, Any] = dict(obs=normal(rows, n, spec.obs_dim), state=normal(rows, spec.state_dim),
+                                  reward=normal(rows), terminal=jnp.asarray(kind == 1, jnp.float32),
+                                  next_obs=normal(rows, n, spec.obs_dim), next_state=normal(rows, spec.state_dim))
+    if next_actions:
+        fields["next_actions_valid"] = jnp.asarray(kind == 0, jnp.float32)
+    if not spec.discrete:
+        mask = jnp.asarray(spec.action_mask())
+        fields["actions"] = jnp.tanh(normal(rows, n, spec.action_dim)) * mask
+        if next_actions:
+            fields["next_actions"] = jnp.tanh(normal(rows, n, spec.action_dim)) * mask
+        return Batch(**fields)
+    sizes = np.asarray(spec.action_sizes)
+    real = np.arange(spec.action_dim)[None] < sizes[:, None]  # [N, K]
+
+    def available(chosen: np.ndarray) -> np.ndarray:
+        avail = (rng.random((rows, n, spec.action_dim)) < 0.6) & real
+        np.put_along_axis(avail, chosen[..., None], True, axis=-1)
+        return avail
+
+    actions = (rng.random((rows, n)) * sizes).astype(np.int64)
+    following = (rng.random((rows, n)) * sizes).astype(np.int64) if next_actions else np.zeros((rows, n), np.int64)
+    fields.update(actions=jnp.asarray(actions, jnp.int32), avail=jnp.asarray(available(actions)),
+                  next_avail=jnp.asarray(available(following)))
+    if next_actions:
+        fields["next_actions"] = jnp.asarray(following, jnp.int32)
+    return Batch(**fields)
 
 
 def save_hopper_shaped_dataset(path: Path, episode_limit: int = 20) -> Path:

@@ -6,30 +6,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import reference_gaussian_log_prob
+from helpers import random_batch, reference_gaussian_log_prob
 
 from omiga.algos import LearnerSpec, make_learner
-from omiga.algos.base import Batch
 from omiga.algos.bc import bc_loss
 from omiga.nets import policies
 
 CONTINUOUS = LearnerSpec(num_agents=2, obs_dim=3, state_dim=2, action_sizes=(1, 2), discrete=False)
 DISCRETE = LearnerSpec(num_agents=2, obs_dim=3, state_dim=2, action_sizes=(3, 3), discrete=True)
 
-
-def _batch(spec: LearnerSpec, rows: int, seed: int) -> Batch:
-    rng = np.random.default_rng(seed)
-    obs = jnp.asarray(rng.normal(size=(rows, spec.num_agents, spec.obs_dim)), jnp.float32)
-    avail = None
-    if spec.discrete:
-        avail = jnp.asarray(rng.random((rows, spec.num_agents, spec.action_dim)) < 0.7).at[..., 0].set(True)
-        actions = jnp.zeros((rows, spec.num_agents), jnp.int32)
-    else:
-        actions = jnp.asarray(np.tanh(rng.normal(size=(rows, spec.num_agents, spec.action_dim))) * spec.action_mask(),
-                              jnp.float32)
-    zeros = jnp.zeros(rows)
-    return Batch(obs=obs, state=jnp.zeros((rows, spec.state_dim)), actions=actions, reward=zeros, terminal=zeros,
-                 next_obs=obs, next_state=jnp.zeros((rows, spec.state_dim)), avail=avail, next_avail=avail)
 
 
 def test_bc_loss_on_a_hand_computed_example():
@@ -42,7 +27,7 @@ def test_continuous_loss_is_the_negative_log_likelihood(distribution: str):
     dimension is ignored), under either policy distribution; saturated data actions (+-1) are included."""
     learner = make_learner("bc", CONTINUOUS, hidden=(8,), policy_distribution=distribution)
     state = learner.init(jax.random.PRNGKey(0))
-    batch = _batch(CONTINUOUS, 16, seed=1)
+    batch = random_batch(CONTINUOUS, 16, seed=1)
     batch = batch.replace(actions=batch.actions.at[:4].set(jnp.sign(batch.actions[:4])) * CONTINUOUS.action_mask())
     _, metrics = jax.jit(learner.update)(state, batch, jax.random.PRNGKey(0))
     out = learner.actor.apply(state.params["policy"], batch.obs)
@@ -76,14 +61,14 @@ def test_gaussian_samples_stay_in_the_action_box():
 def test_discrete_loss_is_the_masked_cross_entropy():
     learner = make_learner("bc", DISCRETE, hidden=(8,))
     state = learner.init(jax.random.PRNGKey(0))
-    batch = _batch(DISCRETE, 16, seed=2)
+    batch = random_batch(DISCRETE, 16, seed=2)
     _, metrics = jax.jit(learner.update)(state, batch, jax.random.PRNGKey(0))
     logits = np.asarray(learner.actor.apply(state.params["policy"], batch.obs), np.float64)
     avail = np.asarray(batch.avail)
     logits = np.where(avail, logits, -np.inf)
     log_softmax = logits - np.log(np.sum(np.exp(logits - logits.max(-1, keepdims=True)), -1, keepdims=True)) \
         - logits.max(-1, keepdims=True)
-    expected = -np.mean(log_softmax[..., 0])  # every data action is 0
+    expected = -np.mean(np.take_along_axis(log_softmax, np.asarray(batch.actions)[..., None], -1))
     assert float(metrics["policy_loss"]) == pytest.approx(expected, rel=1e-5)
 
 
@@ -95,7 +80,7 @@ def test_lineage_never_steps_the_optimiser(spec: LearnerSpec):
     init = learner.init(jax.random.PRNGKey(0))
     states = {compat: init for compat in update}
     for i in range(5):
-        batch = _batch(spec, 16, seed=i)
+        batch = random_batch(spec, 16, seed=i)
         losses = {}
         for compat in update:
             states[compat], metrics = update[compat](states[compat], batch, jax.random.PRNGKey(i))
@@ -114,7 +99,7 @@ def test_bc_imitates_a_constant_action():
     """A few hundred steps on data whose actions are 0.3 (agent 0) and (-0.5, 0.2) (agent 1): tanh(mean) fits them."""
     learner = make_learner("bc", CONTINUOUS, hidden=(16, 16), policy_lr=3e-3)
     state = learner.init(jax.random.PRNGKey(0))
-    batch = _batch(CONTINUOUS, 64, seed=3)
+    batch = random_batch(CONTINUOUS, 64, seed=3)
     target = jnp.array([[0.3, 0.0], [-0.5, 0.2]])
     noise = 0.05 * jax.random.normal(jax.random.PRNGKey(1), batch.actions.shape)
     batch = batch.replace(actions=jnp.clip(target + noise, -1, 1) * CONTINUOUS.action_mask())

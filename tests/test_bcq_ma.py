@@ -8,9 +8,9 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
+from helpers import random_batch
 
 from omiga.algos import LearnerSpec, make_learner
-from omiga.algos.base import Batch
 from omiga.algos.bcq_ma import (best_candidate, candidate_mask, candidate_target, imitation_loss, kl_divergence,
                                 masked_argmax, reconstruction_loss, soft_clipped_double_q, twin_td_loss)
 from omiga.nets.generative import ConditionalVAE, Perturbation
@@ -84,30 +84,13 @@ def test_decoder_input_layout_and_the_lineage_swap():
                                np.asarray(jnp.tanh(raw(jnp.concatenate([obs, ids, z], -1)))), rtol=1e-6)
 
 
-def _batch(spec: LearnerSpec, batch: int, seed: int) -> Batch:
-    rng = np.random.default_rng(seed)
-    n, d = spec.num_agents, spec.obs_dim
-    f = lambda *shape: jnp.asarray(rng.normal(size=shape), jnp.float32)
-    common = dict(obs=f(batch, n, d), state=f(batch, spec.state_dim), reward=f(batch),
-                  terminal=jnp.asarray(rng.random(batch) < 0.2, jnp.float32), next_obs=f(batch, n, d),
-                  next_state=f(batch, spec.state_dim))
-    if not spec.discrete:
-        return Batch(actions=jnp.tanh(f(batch, n, spec.action_dim)) * jnp.asarray(spec.action_mask()), **common)
-    k = spec.action_dim
-    avail, next_avail = rng.random((batch, n, k)) < 0.6, rng.random((batch, n, k)) < 0.6
-    actions = rng.integers(k, size=(batch, n))
-    np.put_along_axis(avail, actions[..., None], True, axis=-1)
-    next_avail[..., 0] = True
-    return Batch(actions=jnp.asarray(actions, jnp.int32), avail=jnp.asarray(avail), next_avail=jnp.asarray(next_avail),
-                 **common)
-
 
 def test_continuous_update_reports_the_losses_it_minimises():
     spec = LearnerSpec(num_agents=3, obs_dim=5, state_dim=4, action_sizes=(1, 2, 2), discrete=False)
     learner = make_learner("bcq-ma", spec, **SMALL)
     assert learner.latent_dim == 4  # 2 x the action size
     state = learner.init(jax.random.PRNGKey(0))
-    batch, key = _batch(spec, 32, seed=1), jax.random.PRNGKey(5)
+    batch, key = random_batch(spec, 32, seed=1), jax.random.PRNGKey(5)
     new_state, metrics = jax.jit(learner.update)(state, batch, key)
     p, t, mask = state.params, state.target, learner.action_mask
     k_noise, k_target, k_actor = jax.random.split(key, 3)
@@ -147,7 +130,7 @@ def test_discrete_update_is_double_q_over_the_candidates():
     spec = LearnerSpec(num_agents=2, obs_dim=4, state_dim=3, action_sizes=(5, 5), discrete=True)
     learner = make_learner("bcq-ma", spec, **SMALL)
     state = learner.init(jax.random.PRNGKey(0))
-    batch = _batch(spec, 32, seed=2)
+    batch = random_batch(spec, 32, seed=2)
     _, metrics = jax.jit(learner.update)(state, batch, jax.random.PRNGKey(1))
     p, t = state.params, state.target
     logits = np.asarray(learner.imitation.apply(p["imitation"], batch.next_obs))
@@ -174,7 +157,7 @@ def test_lineage_sizes_the_latent_by_agents_and_trains_the_decoder_on_swapped_in
     spec = LearnerSpec(num_agents=2, obs_dim=5, state_dim=4, action_sizes=(2, 2), discrete=False)
     method, lineage = (make_learner("bcq-ma", spec, compat=c, shared_params=False, **SMALL) for c in ("none", "lineage"))
     state = method.init(jax.random.PRNGKey(0))
-    batch = _batch(spec, 32, seed=3)
+    batch = random_batch(spec, 32, seed=3)
     _, m_method = jax.jit(method.update)(state, batch, jax.random.PRNGKey(4))
     _, m_lineage = jax.jit(lineage.update)(state, batch, jax.random.PRNGKey(4))
     assert float(m_method["vae_loss"]) != pytest.approx(float(m_lineage["vae_loss"]), rel=1e-3)
@@ -187,7 +170,7 @@ def test_lineage_sizes_the_latent_by_agents_and_trains_the_decoder_on_swapped_in
 def test_lineage_is_a_no_op_for_discrete_actions():
     spec = LearnerSpec(num_agents=2, obs_dim=4, state_dim=3, action_sizes=(5, 5), discrete=True)
     method, lineage = (make_learner("bcq-ma", spec, compat=c, **SMALL) for c in ("none", "lineage"))
-    state, batch = method.init(jax.random.PRNGKey(0)), _batch(spec, 32, seed=4)
+    state, batch = method.init(jax.random.PRNGKey(0)), random_batch(spec, 32, seed=4)
     a, _ = jax.jit(method.update)(state, batch, jax.random.PRNGKey(1))
     b, _ = jax.jit(lineage.update)(state, batch, jax.random.PRNGKey(1))
     for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):

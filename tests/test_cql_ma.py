@@ -7,9 +7,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import random_batch
 
 from omiga.algos import LearnerSpec, make_learner
-from omiga.algos.base import Batch
 from omiga.algos.conservative import (cql_penalty, cql_proposals, discrete_cql_penalty, masked_logsumexp,
                                       uniform_actions)
 from omiga.algos.cql_ma import lineage_penalty, policy_objective, temperature_objective
@@ -19,22 +19,6 @@ from omiga.nets.policies import tanh_gaussian_log_prob, tanh_gaussian_sample_wit
 CONTINUOUS = LearnerSpec(num_agents=3, obs_dim=4, state_dim=5, action_sizes=(1, 2, 2), discrete=False)
 DISCRETE = LearnerSpec(num_agents=3, obs_dim=4, state_dim=5, action_sizes=(4, 4, 4), discrete=True)
 
-
-def _batch(spec: LearnerSpec, rows: int, seed: int) -> Batch:
-    rng = np.random.default_rng(seed)
-    f = lambda *shape: jnp.asarray(rng.normal(size=shape), jnp.float32)
-    n = spec.num_agents
-    avail = next_avail = None
-    if spec.discrete:
-        avail = jnp.asarray(rng.random((rows, n, spec.action_dim)) < 0.6)
-        next_avail = jnp.asarray(rng.random((rows, n, spec.action_dim)) < 0.6).at[..., 1].set(True)
-        actions = jnp.asarray(rng.integers(0, spec.action_dim, size=(rows, n)), jnp.int32)
-        avail = avail.at[jnp.arange(rows)[:, None], jnp.arange(n)[None], actions].set(True)
-    else:
-        actions = jnp.tanh(f(rows, n, spec.action_dim)) * jnp.asarray(spec.action_mask())
-    return Batch(obs=f(rows, n, spec.obs_dim), state=f(rows, spec.state_dim), actions=actions, reward=f(rows),
-                 terminal=jnp.asarray(rng.random(rows) < 0.3, jnp.float32), next_obs=f(rows, n, spec.obs_dim),
-                 next_state=f(rows, spec.state_dim), avail=avail, next_avail=next_avail)
 
 
 def test_penalty_equations_on_a_hand_computed_example():
@@ -68,7 +52,7 @@ def test_cql_proposals_carry_the_policys_log_density():
     """M uniform, M from pi(o), M from pi(o'): the policy proposals' densities are the tanh-Gaussian's."""
     learner = make_learner("cql-ma", CONTINUOUS, hidden=(8,), mixer_hidden=4, cql_samples=5)
     state = learner.init(jax.random.PRNGKey(0))
-    batch = _batch(CONTINUOUS, 6, seed=0)
+    batch = random_batch(CONTINUOUS, 6, seed=0)
     policy = state.params["policy"]
     actions, log_p = jax.jit(lambda key: cql_proposals(key, batch.obs, batch.next_obs, 5, learner.action_mask,
                                                        lambda k, obs: learner._policy_samples(policy, k, obs, 5)))(
@@ -109,7 +93,7 @@ def test_discrete_update_reports_the_loss_it_minimises(compat: str):
     learner = make_learner("cql-ma", DISCRETE, hidden=(8,), mixer_hidden=4, gamma=0.9, cql_alpha=0.5, compat=compat)
     state = learner.init(jax.random.PRNGKey(0))
     state = state.replace(target=jax.tree_util.tree_map(lambda x: 1.3 * x + 0.01, state.target))  # target != online
-    batch = _batch(DISCRETE, 16, seed=1)
+    batch = random_batch(DISCRETE, 16, seed=1)
     _, metrics = jax.jit(learner.update)(state, batch, jax.random.PRNGKey(2))
 
     p, t = state.params, state.target
@@ -143,7 +127,7 @@ def test_discrete_update_reports_the_loss_it_minimises(compat: str):
 
 def test_continuous_lineage_changes_only_the_penalty():
     """Same state, batch and key: the same TD loss and actor loss, a different penalty."""
-    batch = _batch(CONTINUOUS, 16, seed=4)
+    batch = random_batch(CONTINUOUS, 16, seed=4)
     metrics = {}
     for compat in ("none", "lineage"):
         learner = make_learner("cql-ma", CONTINUOUS, hidden=(8,), mixer_hidden=4, compat=compat)
@@ -156,7 +140,7 @@ def test_continuous_lineage_changes_only_the_penalty():
 
 def test_lineage_b_drifts_during_training():
     """Trained on the same batches, the lineage's mixer bias runs away; CQL-MA's does not."""
-    batches = [_batch(DISCRETE, 32, seed=i) for i in range(4)]
+    batches = [random_batch(DISCRETE, 32, seed=i) for i in range(4)]
     b_mean = {}
     for compat in ("none", "lineage"):
         learner = make_learner("cql-ma", DISCRETE, hidden=(8,), mixer_hidden=4, compat=compat, q_lr=1e-2)

@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import make_synthetic_dataset, reference_gaussian_log_prob
+from helpers import random_batch, make_synthetic_dataset, reference_gaussian_log_prob
 
 from omiga.algos import LearnerSpec, make_learner
 from omiga.algos.base import Batch
@@ -64,27 +64,6 @@ def test_sampler_gives_the_next_rows_action_and_marks_episode_ends():
         assert (~valid).any() and valid.any()
         assert np.all(np.asarray(batch.terminal)[valid] == 0)  # a next action exists only inside an episode
 
-
-def _batch(spec: LearnerSpec, batch: int, seed: int) -> Batch:
-    """Random rows; about a fifth terminal, a tenth truncated (no next action), the rest inside episodes."""
-    rng = np.random.default_rng(seed)
-    n, d = spec.num_agents, spec.obs_dim
-    f = lambda *shape: jnp.asarray(rng.normal(size=shape), jnp.float32)
-    kind = rng.choice(3, size=batch, p=[0.7, 0.2, 0.1])  # inside, terminal, truncated
-    common = dict(obs=f(batch, n, d), state=f(batch, spec.state_dim), reward=f(batch),
-                  terminal=jnp.asarray(kind == 1, jnp.float32), next_obs=f(batch, n, d),
-                  next_state=f(batch, spec.state_dim), next_actions_valid=jnp.asarray(kind == 0, jnp.float32))
-    if not spec.discrete:
-        mask = jnp.asarray(spec.action_mask())
-        return Batch(actions=jnp.tanh(f(batch, n, spec.action_dim)) * mask,
-                     next_actions=jnp.tanh(f(batch, n, spec.action_dim)) * mask, **common)
-    k = spec.action_dim
-    avail, next_avail = rng.random((batch, n, k)) < 0.6, rng.random((batch, n, k)) < 0.6
-    actions, next_actions = rng.integers(k, size=(batch, n)), rng.integers(k, size=(batch, n))
-    np.put_along_axis(avail, actions[..., None], True, axis=-1)
-    np.put_along_axis(next_avail, next_actions[..., None], True, axis=-1)
-    return Batch(actions=jnp.asarray(actions, jnp.int32), next_actions=jnp.asarray(next_actions, jnp.int32),
-                 avail=jnp.asarray(avail), next_avail=jnp.asarray(next_avail), **common)
 
 
 def _expected_losses(learner, state, new_state, batch: Batch, key: jax.Array, lineage: bool) -> tuple[float, float]:
@@ -146,7 +125,7 @@ def test_update_reports_the_losses_it_minimises(discrete: bool, distribution: st
     learner = make_learner("icq", spec, beta_critic=2.0, beta_actor=0.5, compat=compat,
                            policy_distribution=distribution, **SMALL)
     state = learner.init(jax.random.PRNGKey(0))
-    batch, key = _batch(spec, 48, seed=1), jax.random.PRNGKey(3)
+    batch, key = random_batch(spec, 48, seed=1, next_actions=True), jax.random.PRNGKey(3)
     new_state, metrics = jax.jit(learner.update)(state, batch, key)
     q_loss, pi_loss = _expected_losses(learner, state, new_state, batch, key, compat == "lineage")
     assert float(metrics["q_loss"]) == pytest.approx(q_loss, rel=1e-4)
@@ -157,7 +136,7 @@ def test_update_reports_the_losses_it_minimises(discrete: bool, distribution: st
 def test_rows_without_a_next_action_do_not_matter_and_lineage_differs():
     spec = LearnerSpec(num_agents=2, obs_dim=4, state_dim=3, action_sizes=(2, 2), discrete=False)
     method, lineage = (make_learner("icq", spec, compat=c, **SMALL) for c in ("none", "lineage"))
-    state, batch, key = method.init(jax.random.PRNGKey(0)), _batch(spec, 64, seed=2), jax.random.PRNGKey(1)
+    state, batch, key = method.init(jax.random.PRNGKey(0)), random_batch(spec, 64, seed=2, next_actions=True), jax.random.PRNGKey(1)
     update = jax.jit(method.update)
     _, metrics = update(state, batch, key)
     # The placeholder actions of rows without a next one (truncated or terminal ends) change nothing.

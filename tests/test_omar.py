@@ -7,9 +7,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import random_batch
 
 from omiga.algos import LearnerSpec, make_learner
-from omiga.algos.base import Batch
 from omiga.algos.conservative import cql_penalty, cql_proposals
 from omiga.algos.omar import (OmarConfig, action_search, discrete_policy_objective, noisy_policy_samples,
                               policy_objective, rectified_action, twin_critic_loss, twin_td_target)
@@ -19,22 +19,6 @@ from omiga.nets.critics import twin_head_params
 CONTINUOUS = LearnerSpec(num_agents=3, obs_dim=4, state_dim=5, action_sizes=(1, 2, 2), discrete=False)
 DISCRETE = LearnerSpec(num_agents=2, obs_dim=4, state_dim=5, action_sizes=(4, 3), discrete=True)
 
-
-def _batch(spec: LearnerSpec, rows: int, seed: int) -> Batch:
-    rng = np.random.default_rng(seed)
-    f = lambda *shape: jnp.asarray(rng.normal(size=shape), jnp.float32)
-    n = spec.num_agents
-    avail = next_avail = None
-    if spec.discrete:
-        valid = np.arange(spec.action_dim)[None] < np.asarray(spec.action_sizes)[:, None]
-        avail = jnp.asarray((rng.random((rows, n, spec.action_dim)) < 0.6) & valid).at[..., 0].set(True)
-        next_avail = jnp.asarray((rng.random((rows, n, spec.action_dim)) < 0.6) & valid).at[..., 1].set(True)
-        actions = jnp.zeros((rows, n), jnp.int32)
-    else:
-        actions = jnp.tanh(f(rows, n, spec.action_dim)) * jnp.asarray(spec.action_mask())
-    return Batch(obs=f(rows, n, spec.obs_dim), state=f(rows, spec.state_dim), actions=actions, reward=f(rows),
-                 terminal=jnp.asarray(rng.random(rows) < 0.3, jnp.float32), next_obs=f(rows, n, spec.obs_dim),
-                 next_state=f(rows, spec.state_dim), avail=avail, next_avail=next_avail)
 
 
 def test_equations_on_a_hand_computed_example():
@@ -123,7 +107,7 @@ def test_refitted_search_beats_the_lineages_saturating_search():
 def test_twin_head_params_evaluate_one_head():
     learner = make_learner("omar", CONTINUOUS, hidden=(8,))
     state = learner.init(jax.random.PRNGKey(0))
-    batch = _batch(CONTINUOUS, 5, seed=0)
+    batch = random_batch(CONTINUOUS, 5, seed=0)
     both = learner.q_net.apply(state.params["q"], batch.obs, batch.actions)
     for head in (0, 1):
         one = learner.q1_net.apply(twin_head_params(state.params["q"], head), batch.obs, batch.actions)
@@ -135,7 +119,7 @@ def test_continuous_update_reports_the_critic_loss_it_minimises():
     learner = make_learner("omar", CONTINUOUS, hidden=(8,), gamma=0.9, cql_alpha=0.5, cql_samples=4)
     state = learner.init(jax.random.PRNGKey(0))
     state = state.replace(target=jax.tree_util.tree_map(lambda x: 1.2 * x, state.target))
-    batch = _batch(CONTINUOUS, 16, seed=1)
+    batch = random_batch(CONTINUOUS, 16, seed=1)
     key = jax.random.PRNGKey(2)
     _, metrics = jax.jit(learner.update)(state, batch, key)
 
@@ -157,7 +141,7 @@ def test_continuous_update_reports_the_critic_loss_it_minimises():
 
 @pytest.mark.parametrize("spec", [CONTINUOUS, DISCRETE], ids=["continuous", "discrete"])
 def test_lineage_changes_only_the_continuous_search(spec: LearnerSpec):
-    batch = _batch(spec, 16, seed=3)
+    batch = random_batch(spec, 16, seed=3)
     metrics = {}
     for compat in ("none", "lineage"):
         learner = make_learner("omar", spec, hidden=(8,), compat=compat)
@@ -171,7 +155,7 @@ def test_lineage_changes_only_the_continuous_search(spec: LearnerSpec):
 def test_discrete_rectified_action_is_the_best_available_under_q1():
     learner = make_learner("omar", DISCRETE, hidden=(8,), omar_coe=1.0, policy_lr=5e-2)
     state = learner.init(jax.random.PRNGKey(0))
-    batch = _batch(DISCRETE, 32, seed=6)
+    batch = random_batch(DISCRETE, 32, seed=6)
     update = jax.jit(learner.update)
     for i in range(60):  # omar_coe 1: pure imitation of argmax_{available} Q^1 (the critic learns meanwhile)
         state, _ = update(state, batch, jax.random.PRNGKey(i))

@@ -7,11 +7,10 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
-from helpers import (GAME_BEHAVIOUR, GAME_PAYOFF, continuous_game_dataset, matrix_game_dataset,
+from helpers import (random_batch, GAME_BEHAVIOUR, GAME_PAYOFF, continuous_game_dataset, matrix_game_dataset,
                      reference_gaussian_log_prob)
 
 from omiga.algos import LearnerSpec, make_learner
-from omiga.algos.base import Batch
 from omiga.algos.omiga import policy_weights, td_target, v_objective, weighted_log_likelihood
 from omiga.nets.mixer import mix
 from omiga.nets.policies import tanh_gaussian_log_prob
@@ -64,14 +63,6 @@ def test_tanh_gaussian_log_prob_matches_change_of_variables():
     assert float(got[0]) == pytest.approx(expected, rel=1e-5)
 
 
-def _random_batch(spec: LearnerSpec, batch: int, seed: int) -> Batch:
-    rng = np.random.default_rng(seed)
-    n, d = spec.num_agents, spec.obs_dim
-    f = lambda *shape: jnp.asarray(rng.normal(size=shape), jnp.float32)
-    return Batch(obs=f(batch, n, d), state=f(batch, spec.state_dim), actions=jnp.tanh(f(batch, n, spec.action_dim)),
-                 reward=f(batch), terminal=jnp.asarray(rng.random(batch) < 0.2, jnp.float32),
-                 next_obs=f(batch, n, d), next_state=f(batch, spec.state_dim))
-
 
 @pytest.mark.parametrize("algo", ["omiga", "omiga-w/o-w", "omiga-local-w"])
 @pytest.mark.parametrize("shared", [True, False])
@@ -82,7 +73,7 @@ def test_update_reports_the_losses_it_minimises(algo, shared, distribution):
     learner = make_learner(algo, spec, hidden=(16, 16), mixer_hidden=8, alpha=3.0, shared_params=shared,
                            policy_distribution=distribution)
     state = learner.init(jax.random.PRNGKey(0))
-    batch = _random_batch(spec, 32, seed=1)
+    batch = random_batch(spec, 32, seed=1)
     new_state, metrics = jax.jit(learner.update)(state, batch, jax.random.PRNGKey(1))
 
     p, t = state.params, state.target
@@ -118,8 +109,8 @@ def test_mixer_weights_are_non_negative(weighting):
     state = learner.init(jax.random.PRNGKey(3))
     update = jax.jit(learner.update)
     for i in range(20):  # large steps push the heads' raw outputs to both signs
-        state, _ = update(state, _random_batch(spec, 64, seed=i), jax.random.PRNGKey(i))
-    batch = _random_batch(spec, 512, seed=99)
+        state, _ = update(state, random_batch(spec, 64, seed=i), jax.random.PRNGKey(i))
+    batch = random_batch(spec, 512, seed=99)
     w, _ = learner.mixer.apply(state.params["mixer"], batch.state * 10, batch.obs * 10)
     assert w.shape == (512, 4)
     assert bool(jnp.all(w >= 0))

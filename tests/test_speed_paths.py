@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import random_batch
 
 import omiga.nets.layers as layers
 from omiga.nets.layers import MLP, AgentMLP, Dense, mlp_forward, mlp_reference
@@ -113,14 +114,9 @@ def test_omiga_update_same_with_fast_and_plain_layers(monkeypatch):
     """One full OMIGA update (float32) gives the same metrics and parameters through either MLP path,
     and the bfloat16 update runs and stays close."""
     from omiga.algos import LearnerSpec, make_learner
-    from omiga.algos.base import Batch
 
     spec = LearnerSpec(num_agents=2, obs_dim=6, state_dim=6, action_sizes=(2, 2), discrete=False)
-    r = np.random.default_rng(0)
-    batch = Batch(obs=jnp.asarray(r.normal(size=(16, 2, 6)), jnp.float32), state=jnp.asarray(r.normal(size=(16, 6)), jnp.float32),
-                  actions=jnp.asarray(np.tanh(r.normal(size=(16, 2, 2))), jnp.float32), reward=jnp.asarray(r.normal(size=16), jnp.float32),
-                  terminal=jnp.zeros(16), next_obs=jnp.asarray(r.normal(size=(16, 2, 6)), jnp.float32),
-                  next_state=jnp.asarray(r.normal(size=(16, 6)), jnp.float32))
+    batch = random_batch(spec, 16, seed=0)
 
     def run(dtype):
         learner = make_learner("omiga", spec, hidden=(32, 32), mixer_hidden=8, compute_dtype=dtype)
