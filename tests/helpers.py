@@ -82,10 +82,10 @@ def make_synthetic_dataset(num_agents: int = 3, discrete: bool = False, episodes
 
 
 def random_batch(spec: LearnerSpec, rows: int, seed: int, *, next_actions: bool = False) -> Batch:
-    """A minibatch of random rows shaped for ``spec``, as :func:`omiga.train.sampler.sample_batch` would give it.
+    """A minibatch of random rows shaped for ``spec`` like :func:`omiga.train.sampler.sample_batch`'s.
 
-    Rows are 70% inside an episode, 20% terminal and 10% truncated (no data action follows; that matters only
-    with ``next_actions``, which adds the next row's action and ``next_actions_valid`` for in-sample methods).
+    Rows are 70% inside an episode, 20% terminal and 10% truncated (no data action follows). The next row's
+    action and ``next_actions_valid``, which only in-sample methods read, are filled in with ``next_actions``.
     Continuous actions lie in (-1, 1) and are zero on each agent's padded dimensions. Discrete actions are
     drawn among each agent's real actions; about 60% of the real actions are available, always including the
     data's own (and action 0 in ``next_avail`` when no next action is given), never a padded one.
