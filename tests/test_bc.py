@@ -16,7 +16,6 @@ CONTINUOUS = LearnerSpec(num_agents=2, obs_dim=3, state_dim=2, action_sizes=(1, 
 DISCRETE = LearnerSpec(num_agents=2, obs_dim=3, state_dim=2, action_sizes=(3, 3), discrete=True)
 
 
-
 def test_bc_loss_on_a_hand_computed_example():
     assert float(bc_loss(jnp.array([[-1.0, -2.0], [-3.0, 0.0]]))) == pytest.approx(1.5)
 

@@ -84,7 +84,6 @@ def test_decoder_input_layout_and_the_lineage_swap():
                                np.asarray(jnp.tanh(raw(jnp.concatenate([obs, ids, z], -1)))), rtol=1e-6)
 
 
-
 def test_continuous_update_reports_the_losses_it_minimises():
     spec = LearnerSpec(num_agents=3, obs_dim=5, state_dim=4, action_sizes=(1, 2, 2), discrete=False)
     learner = make_learner("bcq-ma", spec, **SMALL)

@@ -20,7 +20,6 @@ CONTINUOUS = LearnerSpec(num_agents=3, obs_dim=4, state_dim=5, action_sizes=(1, 
 DISCRETE = LearnerSpec(num_agents=3, obs_dim=4, state_dim=5, action_sizes=(4, 4, 4), discrete=True)
 
 
-
 def test_penalty_equations_on_a_hand_computed_example():
     # Continuous, importance sampled: logsumexp_j (Q_j - log p_j) - Q_data, p = (1, 1/2).
     q = jnp.array([1.0, 2.0]).reshape(2, 1, 1)

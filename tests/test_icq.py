@@ -65,7 +65,6 @@ def test_sampler_gives_the_next_rows_action_and_marks_episode_ends():
         assert np.all(np.asarray(batch.terminal)[valid] == 0)  # a next action exists only inside an episode
 
 
-
 def _expected_losses(learner, state, new_state, batch: Batch, key: jax.Array, lineage: bool) -> tuple[float, float]:
     """q_loss and policy_loss recomputed from the networks, written out plainly."""
     c, p, t = learner.config, state.params, state.target

@@ -20,7 +20,6 @@ CONTINUOUS = LearnerSpec(num_agents=3, obs_dim=4, state_dim=5, action_sizes=(1, 
 DISCRETE = LearnerSpec(num_agents=2, obs_dim=4, state_dim=5, action_sizes=(4, 3), discrete=True)
 
 
-
 def test_equations_on_a_hand_computed_example():
     # Target: the smaller twin; terminal rows do not bootstrap.
     next_q = jnp.array([[[1.0, 4.0]], [[2.0, 3.0]]])  # [2, B=1, N=2]

@@ -63,7 +63,6 @@ def test_tanh_gaussian_log_prob_matches_change_of_variables():
     assert float(got[0]) == pytest.approx(expected, rel=1e-5)
 
 
-
 @pytest.mark.parametrize("algo", ["omiga", "omiga-w/o-w", "omiga-local-w"])
 @pytest.mark.parametrize("shared", [True, False])
 @pytest.mark.parametrize("distribution", ["gaussian", "tanh-gaussian"])
