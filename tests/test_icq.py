@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import random_batch, make_synthetic_dataset, reference_gaussian_log_prob
+from helpers import make_synthetic_dataset, random_batch, reference_gaussian_log_prob
 
 from omiga.algos import LearnerSpec, make_learner
 from omiga.algos.base import Batch
@@ -135,7 +135,8 @@ def test_update_reports_the_losses_it_minimises(discrete: bool, distribution: st
 def test_rows_without_a_next_action_do_not_matter_and_lineage_differs():
     spec = LearnerSpec(num_agents=2, obs_dim=4, state_dim=3, action_sizes=(2, 2), discrete=False)
     method, lineage = (make_learner("icq", spec, compat=c, **SMALL) for c in ("none", "lineage"))
-    state, batch, key = method.init(jax.random.PRNGKey(0)), random_batch(spec, 64, seed=2, next_actions=True), jax.random.PRNGKey(1)
+    state, key = method.init(jax.random.PRNGKey(0)), jax.random.PRNGKey(1)
+    batch = random_batch(spec, 64, seed=2, next_actions=True)
     update = jax.jit(method.update)
     _, metrics = update(state, batch, key)
     # The placeholder actions of rows without a next one (truncated or terminal ends) change nothing.

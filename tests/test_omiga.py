@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
-from helpers import (random_batch, GAME_BEHAVIOUR, GAME_PAYOFF, continuous_game_dataset, matrix_game_dataset,
+from helpers import (GAME_BEHAVIOUR, GAME_PAYOFF, continuous_game_dataset, matrix_game_dataset, random_batch,
                      reference_gaussian_log_prob)
 
 from omiga.algos import LearnerSpec, make_learner
