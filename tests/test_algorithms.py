@@ -4,7 +4,7 @@ For every name in :data:`omiga.algos.ALGORITHMS`, continuous and discrete, on sy
 6 agents (agents with different observation and action sizes; discrete data with masks that forbid some
 actions; each kind on 3 agents and on one of 1 or 6, so that both sizes are covered): finite metrics after a few hundred updates, actions inside [-1, 1] (padded dimensions zero) or
 among the available ones, checkpoint save / load giving identical actions, the same seed giving identical
-numbers, seeds vmapped equal to the same seeds run alone, and a bit-exact resume. A new algorithm is
+numbers, a seed's numbers independent of the seeds vmapped beside it, and a bit-exact resume. A new algorithm is
 covered by registering it; nothing here names one.
 """
 
@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import functools
 import math
 
 import jax
@@ -60,14 +61,20 @@ def _check_metrics_finite(name: str, out_dir) -> None:
             assert math.isfinite(float(value)), f"{name}: metric {key} = {value} at step {row['step']}"
 
 
+@functools.partial(jax.jit, static_argnums=(0, 5))
+def _act_all_seeds(learner, params, obs, avail, keys, deterministic: bool):
+    """``learner.act`` for every seed's policy ([S, ...] params and keys), compiled once: eager, it costs the
+    suite more than the training it checks."""
+    return jax.vmap(lambda p, k: learner.act(p, obs, avail, k, deterministic))(params, keys)
+
+
 def _check_actions(name: str, learner, params, dataset, seeds: int) -> None:
     """Deterministic and sampled actions are inside [-1, 1] with padded dims zero, or available."""
     batch = sample_batch(to_device(dataset, "global"), jax.random.PRNGKey(7), 64)
     spec = learner.spec
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(seeds))
     for deterministic in (True, False):
-        for seed in range(seeds):
-            actions = np.asarray(learner.act(_seed_slice(params, seed), batch.obs, batch.avail,
-                                             jax.random.PRNGKey(seed), deterministic))
+        for actions in np.asarray(_act_all_seeds(learner, params, batch.obs, batch.avail, keys, deterministic)):
             if spec.discrete:
                 assert actions.shape == (64, spec.num_agents)
                 chosen = np.take_along_axis(np.asarray(batch.avail), actions[..., None], axis=-1)[..., 0]
@@ -99,13 +106,15 @@ def test_algorithm_contract(name: str, discrete: bool, tmp_path):
     for a, b in zip(_leaves(straight.state), _leaves(resumed.state), strict=True):
         np.testing.assert_array_equal(a, b)
 
-    # Seeds vmapped equal the same seed trained alone, up to float reassociation in batched matmuls (whose
-    # order of summation XLA's kernels choose per CPU), compared early, before chaotic training amplifies
-    # rounding: per leaf, under 1% of how far training moved it from its initial value. A seed that got
-    # another seed's data or keys would differ by about as much as training moved it.
-    alone = fit(learner, dataset, _config(tmp_path, "alone", CHUNK, seeds=(3,)))
-    start = init_states(learner, seed_keys((3,))[0])
-    for a, b, initial in zip(_leaves(_seed_slice(half.state, 1)), _leaves(_seed_slice(alone.state, 0)),
+    # A seed's numbers do not depend on the seeds trained beside it: seed 3 next to seed 0 (second in the
+    # batch) equals seed 3 next to seed 5 (first), as it would alone. A seed that got another seed's data,
+    # keys or gradients would differ by about as much as training moved it; the tolerance, 1% of that per
+    # leaf, allows for kernels whose order of summation depends on the position in the batch. Compared
+    # early, before chaotic training amplifies rounding. Two seeds each: the training step compiled for
+    # the runs above serves.
+    partnered = fit(learner, dataset, _config(tmp_path, "partnered", CHUNK, seeds=(3, 5)))
+    start = init_states(learner, seed_keys((3, 5))[0])
+    for a, b, initial in zip(_leaves(_seed_slice(half.state, 1)), _leaves(_seed_slice(partnered.state, 0)),
                              _leaves(_seed_slice(start, 0)), strict=True):
         moved = float(np.max(np.abs(b.astype(np.float64) - initial), initial=0.0))
         assert float(np.max(np.abs(a.astype(np.float64) - b), initial=0.0)) <= 1e-2 * moved + 1e-7
@@ -117,11 +126,10 @@ def test_algorithm_contract(name: str, discrete: bool, tmp_path):
     loaded, loaded_params, run = load_policy(straight.out_dir)
     assert run["algo"] == name and run["step"] == STEPS
     batch = sample_batch(to_device(dataset, "global"), jax.random.PRNGKey(8), 64)
-    for seed in range(2):
-        key = jax.random.PRNGKey(0)
-        want = learner.act(_seed_slice(params, seed), batch.obs, batch.avail, key, True)
-        got = loaded.act(_seed_slice(loaded_params, seed), batch.obs, batch.avail, key, True)
-        np.testing.assert_array_equal(np.asarray(want), np.asarray(got))
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.zeros(2, jnp.int32))
+    want = _act_all_seeds(learner, params, batch.obs, batch.avail, keys, True)
+    got = _act_all_seeds(loaded, loaded_params, batch.obs, batch.avail, keys, True)
+    np.testing.assert_array_equal(np.asarray(want), np.asarray(got))
 
 
 @pytest.mark.parametrize("num_agents, discrete", SHAPES, ids=[f"{n}{'d' if d else 'c'}" for n, d in SHAPES])
