@@ -20,6 +20,10 @@ Bars, and why:
   method that uses rewards at all must move towards them, while conservatism may keep it short of the
   optimum: a quarter of the gap separates "learned from the rewards" from "imitated" with a wide margin
   over seed noise, without asking conservative methods for the unconstrained optimum.
+* ``omiga``, the library's method, must recover the optimum from the poor data: (2, 3) on the game (each
+  agent's optimal action is also its best on average under the behaviour, so a monotone value decomposition
+  can represent it; the behaviour never plays agent 0's unavailable action 1, which would pay more), and an
+  action within 0.12 of (0.4, 0.4) on the continuous game.
 
 Sizes: hidden (32, 32), mixer 16 (BCQ-MA's VAE 32 x 2), 3000 updates of 128 on the game, 4000 of 128 on the continuous game, one seed. A method may
 need a temperature or trade-off scaled to these rewards (listed in ``SETTINGS`` with the reason).
@@ -42,6 +46,7 @@ from omiga.train.sampler import learner_spec
 
 BASE = {"hidden": (32, 32), "mixer_hidden": 16, "vae_hidden": (32, 32), "gamma": 0.0}
 IMITATION = {"bc"}
+OPTIMAL = {"omiga"}
 # Per-algorithm settings for these small-reward one-step tasks (the algorithms' defaults otherwise):
 SETTINGS: dict[str, dict] = {
     # OMIGA's alpha divides advantages of a few reward units: the paper's 10 makes every weight ~1 (imitation).
@@ -84,6 +89,8 @@ def test_discrete_game(name: str, tmp_path):
     imitation = [int(np.argmax(p)) for p in GAME_BEHAVIOUR]
     if name in IMITATION:
         assert greedy.tolist() == imitation, f"{name} should imitate the behaviour's {imitation}, played {greedy}"
+    elif name in OPTIMAL:
+        assert greedy.tolist() == [2, 3], f"{name} played {greedy.tolist()}, not the optimum (2, 3)"
     else:
         assert payoff > GAME_PAYOFF[imitation[0], imitation[1]], f"{name} played {greedy.tolist()} (payoff {payoff})"
 
@@ -96,5 +103,7 @@ def test_continuous_game(name: str, tmp_path):
     reward = float(continuous_game_reward(joint[0], joint[1]))
     if name in IMITATION:
         np.testing.assert_allclose(joint, CONTINUOUS_BEHAVIOUR_MEAN, atol=0.1)
+    elif name in OPTIMAL:
+        np.testing.assert_allclose(joint, [0.4, 0.4], atol=0.12)
     else:
         assert reward >= CONTINUOUS_BAR, f"{name} acted {joint.tolist()} (reward {reward:.1f}, bar {CONTINUOUS_BAR:.1f})"

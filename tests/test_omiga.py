@@ -1,4 +1,5 @@
-"""OMIGA's equations, its update, and recovery of the optimal joint action from poor data."""
+"""OMIGA's equations and its update (its recovery of the optimal joint action from poor data is checked in
+tests/test_learning.py, beside the other algorithms' learning checks)."""
 
 from __future__ import annotations
 
@@ -7,14 +8,12 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
-from helpers import (GAME_BEHAVIOUR, GAME_PAYOFF, continuous_game_dataset, matrix_game_dataset, random_batch,
-                     reference_gaussian_log_prob)
+from helpers import random_batch, reference_gaussian_log_prob
 
 from omiga.algos import LearnerSpec, make_learner
 from omiga.algos.omiga import policy_weights, td_target, v_objective, weighted_log_likelihood
 from omiga.nets.mixer import mix
 from omiga.nets.policies import tanh_gaussian_log_prob
-from omiga.train.fit import TrainConfig, fit
 
 
 def test_v_objective_minimiser_self_normalises():
@@ -113,38 +112,3 @@ def test_mixer_weights_are_non_negative(weighting):
     w, _ = learner.mixer.apply(state.params["mixer"], batch.state * 10, batch.obs * 10)
     assert w.shape == (512, 4)
     assert bool(jnp.all(w >= 0))
-
-
-def test_discrete_game_recovers_the_optimal_joint_action_from_poor_data(tmp_path):
-    """Payoff: 10 for the joint action (2, 3), less elsewhere. The behaviour policy mostly plays (0, 0) and
-    never agent 0's unavailable action 1 (which would pay more); OMIGA's greedy policy must pick (2, 3),
-    unlike imitation of the behaviour. (The payoff is one where each agent's optimal action is also its
-    best on average under the behaviour, which a monotone value decomposition can represent.)"""
-    dataset = matrix_game_dataset()
-    K = GAME_PAYOFF.shape[0]
-    spec = LearnerSpec(num_agents=2, obs_dim=2, state_dim=3, action_sizes=(K, K), discrete=True)
-    learner = make_learner("omiga", spec, hidden=(32, 32), mixer_hidden=16, alpha=0.25, gamma=0.0)
-    config = TrainConfig(steps=3000, batch_size=128, seeds=(0, 1), obs_mode="local", log_every=1000,
-                         checkpoint_every=3000, out_dir=str(tmp_path / "game"), tensorboard=False, progress=False)
-    result = fit(learner, dataset, config)
-    params = jax.vmap(learner.policy_params)(result.state)
-    obs, mask = jnp.ones((1, 2, 2)), jnp.asarray(dataset.avail[:1])
-    for seed in range(2):
-        seed_params = jax.tree_util.tree_map(lambda x: x[seed], params)
-        greedy = np.asarray(learner.act(seed_params, obs, mask, jax.random.PRNGKey(0), True))[0]
-        assert greedy.tolist() == [2, 3]
-    assert [int(np.argmax(p)) for p in GAME_BEHAVIOUR] == [0, 0]  # imitation would play (0, 0)
-
-
-def test_continuous_game_recovers_the_optimal_joint_action(tmp_path):
-    """r = -(a1 + a2 - 0.8)^2 - (a1 - a2)^2, optimum (0.4, 0.4); the behaviour acts around (-0.3, -0.3)."""
-    dataset = continuous_game_dataset()
-    spec = LearnerSpec(num_agents=2, obs_dim=2, state_dim=3, action_sizes=(1, 1), discrete=False)
-    learner = make_learner("omiga", spec, hidden=(32, 32), mixer_hidden=16, alpha=0.5, gamma=0.0)
-    config = TrainConfig(steps=4000, batch_size=256, seeds=(0,), obs_mode="local", log_every=1000,
-                         checkpoint_every=4000, out_dir=str(tmp_path / "cgame"), tensorboard=False, progress=False)
-    result = fit(learner, dataset, config)
-    params = jax.tree_util.tree_map(lambda x: x[0], jax.vmap(learner.policy_params)(result.state))
-    joint = np.asarray(learner.act(params, jnp.ones((1, 2, 2)), None, jax.random.PRNGKey(0), True))[0, :, 0]
-    np.testing.assert_allclose(joint, [0.4, 0.4], atol=0.12)
-    assert abs(dataset.actions.mean() - (-0.3)) < 0.05  # the data's own mean action is far from the optimum
