@@ -9,7 +9,7 @@ import os
 # child processes the tests start (CLI runs, Ray workers). Training outside the tests keeps XLA's default.
 os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level=0".strip()
 
-from collections.abc import Callable  # noqa: E402
+from collections.abc import Callable, Iterator  # noqa: E402
 from pathlib import Path  # noqa: E402
 from types import ModuleType  # noqa: E402
 
@@ -63,3 +63,15 @@ def run_cli(capsys: pytest.CaptureFixture[str]) -> Callable[..., tuple[int, str,
         return code, out, err
 
     return run
+
+
+@pytest.fixture(scope="module")
+def small_smax_chunks() -> Iterator[None]:
+    """SMAX rollouts in chunks of 8 copies (on 5m_vs_6m) instead of about 560. A rollout simulates whole chunks
+    (their size fixed by the map, so that episodes do not depend on how many are asked for), so the tests'
+    few-episode rollouts cost about 70x less, and a rollout of a few dozen episodes spans several chunks."""
+    from omiga.datasets import recipes
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(recipes, "SMAX_CHUNK_BYTES", 4 * 2**20)
+        yield

@@ -120,7 +120,7 @@ def test_config_ranges_are_checked():
 
 
 # --------------------------------------------------------------------------- recurrent actor and value normalisation
-def test_gru_cli_trains_and_its_policy_rolls_out_with_the_hidden_state_carried(tmp_path, monkeypatch):
+def test_gru_cli_trains_and_its_policy_rolls_out_with_the_hidden_state_carried(tmp_path, monkeypatch, small_smax_chunks):
     out = tmp_path / "run"
     assert main(["behaviour", "train", "--task", "smax-5m_vs_6m", "--steps", str(2 * PER_UPDATE), "--out", str(out),
                  "--quiet", "--num-envs", "4", "--rollout-len", "16", "--epochs", "2", "--minibatches", "2",

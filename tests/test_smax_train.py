@@ -13,7 +13,7 @@ from omiga.datasets.recipes import leading_fraction, smax_rollout
 
 
 @pytest.fixture(scope="module")
-def smax_data():
+def smax_data(small_smax_chunks):
     return smax_rollout("5m_vs_6m", None, 24, seed=5)
 
 
@@ -27,7 +27,8 @@ def test_smax_recipe_is_deterministic_and_valid(smax_data):
     again = smax_rollout("5m_vs_6m", None, 24, seed=5)
     assert again.checksum() == data.checksum()
     assert smax_rollout("5m_vs_6m", None, 24, seed=6).checksum() != data.checksum()
-    # the episodes do not depend on how many are asked for: the first 10 of 24 are the 10 of a 10-episode rollout
+    # the episodes do not depend on how many are asked for: the first 10 of 24 (3 chunks) are the 10 of a
+    # 10-episode rollout (a whole chunk and part of the next)
     first = smax_rollout("5m_vs_6m", None, 10, seed=5)
     np.testing.assert_array_equal(first.reward, data.reward[: first.num_transitions])
     half = leading_fraction(data, 0.5)
