@@ -25,7 +25,7 @@ Bars, and why:
   can represent it; the behaviour never plays agent 0's unavailable action 1, which would pay more), and an
   action within 0.12 of (0.4, 0.4) on the continuous game.
 
-Sizes: hidden (32, 32), mixer 16 (BCQ-MA's VAE 32 x 2), 3000 updates of 128 on the game, 4000 of 128 on the continuous game, one seed. A method may
+Sizes: hidden (32, 32), mixer 16 (BCQ-MA's VAE 32 x 2; OMAR's samples in ``SETTINGS``), 3000 updates of 128 on the game, 4000 of 128 on the continuous game, one seed. A method may
 need a temperature or trade-off scaled to these rewards (listed in ``SETTINGS`` with the reason).
 """
 
@@ -53,7 +53,10 @@ SETTINGS: dict[str, dict] = {
     "omiga": {"alpha": 0.25}, "omiga-w/o-w": {"alpha": 0.25}, "omiga-local-w": {"alpha": 0.25},
     # At CQL's fixed point Q(a) = r(a) + alpha/2 (1 - pi(a)/mu(a)): with alpha = 1 the penalty outweighs the rare
     # optimum's margin at these reward scales (agent 0's best action is 10% of the data); 0.5 keeps it conservative.
-    "omar": {"cql_alpha": 0.5},
+    # OMAR's Monte-Carlo sample counts cut like the networks (its defaults 10 CQL samples, a search of 20 with 5
+    # elites): its update evaluates Q on every sample, so these sizes halve its cost here; it ended at the same
+    # action with either (reward -3.2 at 4000 updates).
+    "omar": {"cql_alpha": 0.5, "cql_samples": 5, "search_samples": 10, "search_elites": 3},
     # BCQ's candidate threshold 0.3 keeps only actions played at least 30% as often as the behaviour's mode: on
     # this game that is (0, 0) alone (agent 0's best action is at 0.2 / 0.7), so BCQ would be BC by
     # construction; 0.1 admits the rare optimum. Continuous: the VAE fits this narrow 1-D behaviour almost
