@@ -51,3 +51,12 @@ def has_bf16_matrix_units() -> bool:
     if device.platform == "tpu":
         return True
     return bool(cpu_flags() & BF16_CPU_FLAGS)
+
+
+def emulated_bf16_note(compute_dtype: str) -> str | None:
+    """Why a run whose matmuls are ``compute_dtype`` trains slower than it could, where it is 'bfloat16' on a
+    device without bf16 matrix units (XLA emulates bf16 there); None otherwise."""
+    if compute_dtype != "bfloat16" or has_bf16_matrix_units():
+        return None
+    return ("bfloat16 matmuls on a device without bf16 matrix units: XLA emulates them, slower than float32 (a new "
+            "run: --compute-dtype float32; a resumed run keeps the dtype it began with)")

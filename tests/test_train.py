@@ -141,6 +141,28 @@ def test_an_auto_dtype_run_resumes_in_the_dtype_it_started_with(tmp_path, monkey
               compute_dtype="bfloat16", **SMALL)
 
 
+def test_bfloat16_without_matrix_units_warns_that_it_is_emulated(tmp_path, monkeypatch):
+    """bfloat16 asked for (or resumed) where the device has no bf16 matrix units trains, slower than float32
+    would: train() says so once, and says nothing where the units exist or the run is float32."""
+    import warnings
+
+    from omiga import devices
+    from omiga.train import train
+
+    dataset = make_synthetic_dataset(num_agents=2, episodes=4, seed=4)
+    monkeypatch.setattr(devices, "has_bf16_matrix_units", lambda: False)
+    with pytest.warns(RuntimeWarning, match="bfloat16 matmuls on a device without bf16 matrix units") as caught:
+        train(dataset, "omiga", _config(tmp_path, "bf16", 10), evaluate=False, compute_dtype="bfloat16", **SMALL)
+    assert len([w for w in caught if "bf16 matrix units" in str(w.message)]) == 1
+    assert devices.emulated_bf16_note("float32") is None
+    monkeypatch.setattr(devices, "has_bf16_matrix_units", lambda: True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        assert devices.emulated_bf16_note("bfloat16") is None
+        train(dataset, "omiga", _config(tmp_path, "bf16", 20), evaluate=False, resume=True,
+              compute_dtype="bfloat16", **SMALL)
+
+
 def _cli(capsys, *argv: str) -> tuple[int, str, str]:
     code = main(list(argv))
     out, err = capsys.readouterr()

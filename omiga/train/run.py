@@ -10,6 +10,7 @@ environment, builds the learner and the evaluator, and runs :func:`omiga.train.f
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
@@ -21,6 +22,7 @@ from omiga.algos import algorithm_entry, make_learner, requested_compute_dtype
 from omiga.algos.base import LearnerSpec
 from omiga.data.format import DatasetMetadata, MultiAgentDataset, load_dataset
 from omiga.datasets.registry import normalised_score, paper_settings, resolve_dataset
+from omiga.devices import emulated_bf16_note
 from omiga.envs import EnvSpec, make_vec_env
 from omiga.errors import OmigaInputError
 from omiga.train.checkpoint import read_checkpoint, restore_state
@@ -100,6 +102,9 @@ def train(dataset: str | Path | MultiAgentDataset, algo: str = "omiga", config: 
     where = str(path) if path else "dataset"
     config = resolve_obs_mode(config, data.metadata)
     learner = make_learner(algo, learner_spec(data, config.obs_mode), **algo_overrides)
+    note = emulated_bf16_note(getattr(learner.config, "compute_dtype", "float32"))
+    if note:
+        warnings.warn(note, RuntimeWarning, stacklevel=2)
     evaluator = None
     make_env = env_factory(data.metadata)
     if evaluate:
