@@ -20,12 +20,13 @@ Bars, and why:
   method that uses rewards at all must move towards them, while conservatism may keep it short of the
   optimum: a quarter of the gap separates "learned from the rewards" from "imitated" with a wide margin
   over seed noise, without asking conservative methods for the unconstrained optimum.
-* ``omiga``, the library's method, must recover the optimum from the poor data: (2, 3) on the game (each
-  agent's optimal action is also its best on average under the behaviour, so a monotone value decomposition
-  can represent it; the behaviour never plays agent 0's unavailable action 1, which would pay more), and an
-  action within 0.12 of (0.4, 0.4) on the continuous game.
+* ``omiga``, the library's method, must recover the optimum from the poor data with each of 2 seeds: (2, 3)
+  on the game (each agent's optimal action is also its best on average under the behaviour, so a monotone
+  value decomposition can represent it; the behaviour never plays agent 0's unavailable action 1, which
+  would pay more), and an action within 0.12 of (0.4, 0.4) on the continuous game.
 
-Sizes: hidden (32, 32), mixer 16 (BCQ-MA's VAE 32 x 2; OMAR's samples in ``SETTINGS``), 3000 updates of 128 on the game, 4000 of 128 on the continuous game, one seed. A method may
+Sizes: hidden (32, 32), mixer 16 (BCQ-MA's VAE 32 x 2; OMAR's samples in ``SETTINGS``), 3000 updates of 128
+on the game, 4000 of 128 on the continuous game, one seed (OMIGA two). A method may
 need a temperature or trade-off scaled to these rewards (listed in ``SETTINGS`` with the reason).
 """
 
@@ -74,39 +75,44 @@ def _overrides(name: str) -> dict:
 
 
 def _train(name: str, dataset, steps: int, batch_size: int, tmp_path):
+    """The learner and each seed's policy params: seeds 0 and 1 for an ``OPTIMAL`` method (both must reach the
+    optimum), seed 0 otherwise."""
+    seeds = (0, 1) if name in OPTIMAL else (0,)
     learner = make_learner(name, learner_spec(dataset, "local"), **_overrides(name))
-    config = TrainConfig(steps=steps, batch_size=batch_size, seeds=(0,), obs_mode="local", eval_every=0,
+    config = TrainConfig(steps=steps, batch_size=batch_size, seeds=seeds, obs_mode="local", eval_every=0,
                          log_every=steps // 4, checkpoint_every=steps, out_dir=str(tmp_path / "run"),
                          tensorboard=False, progress=False)
-    result = fit(learner, dataset, config)
-    return learner, jax.tree_util.tree_map(lambda x: x[0], jax.vmap(learner.policy_params)(result.state))
+    params = jax.vmap(learner.policy_params)(fit(learner, dataset, config).state)
+    return learner, [jax.tree_util.tree_map(lambda x: x[i], params) for i in range(len(seeds))]
 
 
 @pytest.mark.parametrize("name", list(ALGORITHMS))
 def test_discrete_game(name: str, tmp_path):
     dataset = matrix_game_dataset()
-    learner, params = _train(name, dataset, 3000, 128, tmp_path)
-    greedy = np.asarray(learner.act(params, jnp.ones((1, 2, 2)), jnp.asarray(dataset.avail[:1]),
-                                    jax.random.PRNGKey(0), True))[0]
-    payoff = GAME_PAYOFF[greedy[0], greedy[1]]
+    learner, per_seed = _train(name, dataset, 3000, 128, tmp_path)
     imitation = [int(np.argmax(p)) for p in GAME_BEHAVIOUR]
-    if name in IMITATION:
-        assert greedy.tolist() == imitation, f"{name} should imitate the behaviour's {imitation}, played {greedy}"
-    elif name in OPTIMAL:
-        assert greedy.tolist() == [2, 3], f"{name} played {greedy.tolist()}, not the optimum (2, 3)"
-    else:
-        assert payoff > GAME_PAYOFF[imitation[0], imitation[1]], f"{name} played {greedy.tolist()} (payoff {payoff})"
+    for params in per_seed:
+        greedy = np.asarray(learner.act(params, jnp.ones((1, 2, 2)), jnp.asarray(dataset.avail[:1]),
+                                        jax.random.PRNGKey(0), True))[0]
+        payoff = GAME_PAYOFF[greedy[0], greedy[1]]
+        if name in IMITATION:
+            assert greedy.tolist() == imitation, f"{name} should imitate the behaviour's {imitation}, played {greedy}"
+        elif name in OPTIMAL:
+            assert greedy.tolist() == [2, 3], f"{name} played {greedy.tolist()}, not the optimum (2, 3)"
+        else:
+            assert payoff > GAME_PAYOFF[imitation[0], imitation[1]], f"{name} played {greedy.tolist()} (payoff {payoff})"
 
 
 @pytest.mark.parametrize("name", list(ALGORITHMS))
 def test_continuous_game(name: str, tmp_path):
     dataset = continuous_game_dataset()
-    learner, params = _train(name, dataset, 4000, 128, tmp_path)
-    joint = np.asarray(learner.act(params, jnp.ones((1, 2, 2)), None, jax.random.PRNGKey(0), True))[0, :, 0]
-    reward = float(continuous_game_reward(joint[0], joint[1]))
-    if name in IMITATION:
-        np.testing.assert_allclose(joint, CONTINUOUS_BEHAVIOUR_MEAN, atol=0.1)
-    elif name in OPTIMAL:
-        np.testing.assert_allclose(joint, [0.4, 0.4], atol=0.12)
-    else:
-        assert reward >= CONTINUOUS_BAR, f"{name} acted {joint.tolist()} (reward {reward:.1f}, bar {CONTINUOUS_BAR:.1f})"
+    learner, per_seed = _train(name, dataset, 4000, 128, tmp_path)
+    for params in per_seed:
+        joint = np.asarray(learner.act(params, jnp.ones((1, 2, 2)), None, jax.random.PRNGKey(0), True))[0, :, 0]
+        reward = float(continuous_game_reward(joint[0], joint[1]))
+        if name in IMITATION:
+            np.testing.assert_allclose(joint, CONTINUOUS_BEHAVIOUR_MEAN, atol=0.1)
+        elif name in OPTIMAL:
+            np.testing.assert_allclose(joint, [0.4, 0.4], atol=0.12)
+        else:
+            assert reward >= CONTINUOUS_BAR, f"{name} acted {joint.tolist()} (reward {reward:.1f}, bar {CONTINUOUS_BAR:.1f})"
