@@ -102,7 +102,7 @@ def train(dataset: str | Path | MultiAgentDataset, algo: str = "omiga", config: 
     where = str(path) if path else "dataset"
     config = resolve_obs_mode(config, data.metadata)
     learner = make_learner(algo, learner_spec(data, config.obs_mode), **algo_overrides)
-    note = emulated_bf16_note(getattr(learner.config, "compute_dtype", "float32"))
+    note = emulated_bf16_note(learner.config.compute_dtype)
     if note:
         warnings.warn(note, RuntimeWarning, stacklevel=2)
     evaluator = None
