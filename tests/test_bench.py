@@ -200,7 +200,7 @@ def test_sweep_killed_midway_resumes_without_losing_or_duplicating_records(tmp_p
     second = _bench(tiny_suite, runs, records, "--workers", "2")  # the process pool resumes one, starts the other
     output, _ = second.communicate(timeout=600)
     assert second.returncode == 0, output
-    assert "2 cells, 0 already recorded, 2 finished now, 0 failed" in output
+    assert "2 cells, 0 already recorded, 0 copied from suites that recorded the same training, 2 finished now, 0 failed" in output
     files = sorted(records.rglob("*"))
     assert [p.relative_to(records).as_posix() for p in files if p.is_file()] == sorted(
         f"tiny/custom/{c.slug}/seed{s}.json" for c in cells for s in SEEDS)  # nothing else: no temporary files
@@ -229,7 +229,7 @@ def test_sweep_killed_midway_resumes_without_losing_or_duplicating_records(tmp_p
 
     again = _bench(tiny_suite, runs, records)
     output, _ = again.communicate(timeout=300)
-    assert again.returncode == 0 and "2 already recorded, 0 finished now" in output
+    assert again.returncode == 0 and "2 already recorded, 0 copied from suites that recorded the same training, 0 finished now" in output
     assert len(load_records([records])) == 4
 
     # killed after the final checkpoint but before results.json and the records: re-running trains nothing
@@ -320,6 +320,37 @@ def test_a_second_suite_reads_a_shared_cell_back_without_training(tmp_path):
         fcntl.flock(held, fcntl.LOCK_EX)
         with pytest.raises(OmigaInputError, match="another sweep is training this cell now"):
             train_cell("second", "custom", cell, str(folder))
+
+
+def test_a_shared_cell_whose_run_folder_was_deleted_is_copied_from_the_records_not_trained(tmp_path):
+    """Records are kept, run folders need not be: a third suite of the same training copies another suite's
+    records, relabelled as its own, while a cell that differs (another seed set) trains."""
+    import shutil
+
+    runs, records = tmp_path / "runs", tmp_path / "records"
+    first = load_suite_file(_write_suite(tmp_path, save_hopper_shaped_dataset(tmp_path / "hopper.h5"), ("bc",)))
+    run_sweep(first, "custom", runs, records, progress=False)
+    cell = first.cells("custom")[0]
+    shutil.rmtree(run_dir_of(runs, cell))
+    third_file = tmp_path / "third.yaml"
+    third_file.write_text((tmp_path / "tiny.yaml").read_text().replace("name: tiny", "name: third")
+                          .replace("{hidden: [16, 16]}", "{hidden: [16, 16], compute_dtype: float32}"))
+    third = load_suite_file(third_file)
+    same = third.cells("custom")[0]
+    assert cell_state(runs, records, "third", "custom", same) == "recorded by suite tiny, to be copied"
+    result = run_sweep(third, "custom", runs, records, progress=False)
+    assert result.copied == {same.slug: "tiny"} and not result.finished
+    assert not run_dir_of(runs, cell).exists(), "the shared cell was trained again"
+    by_suite = {(r["suite"], r["seed"]): r for r in load_records([records])}
+    for seed in SEEDS:
+        copied, original = by_suite["third", seed], by_suite["tiny", seed]
+        assert (copied["cell"], copied["label"], copied["overrides"]) == (same.slug, same.label, dict(same.overrides))
+        relabelled = ("suite", "cell", "label", "overrides")
+        assert {k: v for k, v in copied.items() if k not in relabelled} == \
+            {k: v for k, v in original.items() if k not in relabelled}
+    assert cell_state(runs, records, "third", "custom", same) == "done"
+    one_seed = dataclasses.replace(cell, protocol=dataclasses.replace(cell.protocol, seeds=(0,)))
+    assert cell_state(runs, records, "fourth", "custom", one_seed) == "new"
 
 
 def test_ray_backend_on_a_local_ray_instance(tmp_path, monkeypatch):

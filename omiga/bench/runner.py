@@ -61,6 +61,9 @@ class SweepResult:
 
     cells: int
     skipped: int = 0
+    copied: dict[str, str] = field(default_factory=dict)
+    """Cells whose records were copied from another suite that recorded the same training (:func:`shared_records`),
+    each with that suite's name."""
     finished: list[str] = field(default_factory=list)
     failed: dict[str, str] = field(default_factory=dict)
 
@@ -93,10 +96,39 @@ def _recorded_state(records_dir: str | Path, suite: str, protocol: str, cell: Ce
     return f"stale: recorded with {', '.join(sorted(differences))}" if differences else "done"
 
 
+def shared_records(records_dir: str | Path, suite: str, protocol: str,
+                   cell: Cell) -> tuple[str, list[dict[str, Any]]] | None:
+    """Another suite's current records of the same training (its run folder, :attr:`Cell.run_key`, which covers
+    the config, dataset and protocol): that suite's name and the records relabelled as ``suite``'s, or None
+    unless one suite has a record for every seed of ``cell``.
+
+    So a cell that suites share trains once even after its run folder was deleted (the records kept, the
+    checkpoints and logs not)."""
+    found: dict[str, dict[int, dict[str, Any]]] = {}
+    for path in sorted(Path(records_dir).glob(f"*/*/{cell.slug.split('/')[0]}/*/seed*.json")):
+        source = path.relative_to(records_dir).parts[0]
+        if source == suite:
+            continue
+        try:
+            record = read_record(path)
+        except OmigaInputError:
+            continue
+        if (record.get("train_config", {}).get("out_dir") == cell.run_key and record["seed"] in cell.protocol.seeds
+                and record["final"]["step"] == cell.protocol.steps
+                and not cell.config_differences(*trained_algo_config(record))):
+            found.setdefault(source, {})[record["seed"]] = record
+    for source, by_seed in found.items():
+        if set(by_seed) == set(cell.protocol.seeds):
+            return source, [{**by_seed[seed], "suite": suite, "protocol": protocol, "cell": cell.slug,
+                             "label": cell.label, "overrides": dict(cell.overrides)} for seed in cell.protocol.seeds]
+    return None
+
+
 def cell_state(runs_dir: str | Path, records_dir: str | Path, suite: str, protocol: str, cell: Cell) -> str:
-    """What a sweep would do with ``cell``, in words: "done", "trained, to be recorded" (e.g. by another
-    suite that shares its run folder), "partly trained: step N of M" (it resumes from its checkpoint's step) or
-    "new", the last two with the stale records they will replace."""
+    """What a sweep would do with ``cell``, in words: "done", "trained, to be recorded" (e.g. by another suite
+    that shares its run folder), "recorded by suite S, to be copied" (the same training, its run folder gone:
+    :func:`shared_records`), "partly trained: step N of M" (it resumes from its checkpoint's step) or "new", the last four with
+    the stale records they will replace."""
     recorded = _recorded_state(records_dir, suite, protocol, cell)
     if recorded == "done":
         return "done"
@@ -104,6 +136,9 @@ def cell_state(runs_dir: str | Path, records_dir: str | Path, suite: str, protoc
     folder = run_dir_of(runs_dir, cell)
     if _finished(folder, cell.protocol.steps):
         return "trained, to be recorded" + stale
+    shared = shared_records(records_dir, suite, protocol, cell)
+    if shared is not None:
+        return f"recorded by suite {shared[0]}, to be copied" + (f" ({recorded}: replaced)" if stale else "")
     from omiga.train.checkpoint import read_checkpoint
     from omiga.train.fit import CHECKPOINT_NAME
 
@@ -462,6 +497,14 @@ def run_sweep(suite: Suite, protocol: str = "reduced", runs_dir: str | Path = "r
     all_cells = suite.cells(protocol) if cells is None else cells
     todo = [c for c in all_cells if not is_recorded(records_dir, suite.name, protocol, c)]
     result = SweepResult(cells=len(all_cells), skipped=len(all_cells) - len(todo))
+    for cell in list(todo):   # a finished run folder is read back instead: its record counts every call's time
+        shared = None if _finished(run_dir_of(runs_dir, cell), cell.protocol.steps) else \
+            shared_records(records_dir, suite.name, protocol, cell)
+        if shared is not None:
+            for record in shared[1]:
+                write_record(record_path(records_dir, suite.name, protocol, cell.slug, record["seed"]), record)
+            result.copied[cell.slug] = shared[0]
+            todo.remove(cell)
     if not todo:
         return result
     tasks = [(c, run_dir_of(runs_dir, c)) for c in todo]

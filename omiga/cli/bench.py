@@ -91,7 +91,8 @@ def run_bench(args: argparse.Namespace) -> int:
     result = run_sweep(suite, args.protocol, args.runs, args.records, args.backend, args.workers, args.address,
                        args.cpus_per_run, progress=not args.no_progress, cells=cells)
     print(f"{suite.name} ({args.protocol}): {result.cells} cells, {result.skipped} already recorded, "
-          f"{len(result.finished)} finished now, {len(result.failed)} failed; records in {args.records}")
+          f"{len(result.copied)} copied from suites that recorded the same training, {len(result.finished)} finished "
+          f"now, {len(result.failed)} failed; records in {args.records}")
     for slug, problem in result.failed.items():
         print(f"failed: {slug}: {problem}")
     return 1 if result.failed else 0
