@@ -59,4 +59,4 @@ def emulated_bf16_note(compute_dtype: str) -> str | None:
     if compute_dtype != "bfloat16" or has_bf16_matrix_units():
         return None
     return ("bfloat16 matmuls on a device without bf16 matrix units: XLA emulates them, slower than float32 (a new "
-            "run: --compute-dtype float32; a resumed run keeps the dtype it began with)")
+            "or resumed run: --compute-dtype float32, or auto)")

@@ -280,7 +280,7 @@ def test_suites_share_the_run_folder_of_the_same_training():
 
 def test_an_auto_dtype_cell_has_one_run_folder_on_every_kind_of_machine(monkeypatch):
     """'auto' resolves per machine, but the folder is named by what was asked: a cell resumed on another kind of
-    machine finds its run (which then keeps its dtype), while an explicit dtype is a folder of its own."""
+    machine finds its run (and goes on in that machine's dtype), while an explicit dtype is a folder of its own."""
     cell = next(c for c in named_suites()["precision"].cells("reduced") if dict(c.overrides)["compute_dtype"] == "float32")
     auto = dataclasses.replace(cell, overrides=(("compute_dtype", "auto"),))
     keys = {}

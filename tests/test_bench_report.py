@@ -255,6 +255,10 @@ def test_precision_verdict_follows_welchs_test() -> None:
     elsewhere = [{**r, "device": "cpu (cpu, AMD EPYC, no bf16 matrix units, 1 of 2 CPU cores)"}
                  if r["overrides"]["compute_dtype"] == "float32" else r for r in records]
     assert "| 50 / 140 (different devices) |" in report.precision_section(report.prepare(elsewhere))
+    # a side with a run that trained part of the way in the other dtype compares nothing
+    switched = [{**r, "compute_dtypes": [{"from_step": 0, "dtype": "bfloat16"}, {"from_step": 100, "dtype": "float32"}]}
+                if r["overrides"]["compute_dtype"] == "bfloat16" and r["seed"] == 0 else r for r in records]
+    assert report.precision_comparisons(report.prepare(switched)) == []
 
 
 def test_foreign_or_broken_files_stop_with_one_line_naming_them(tmp_path: Path) -> None:
@@ -487,6 +491,10 @@ def test_the_protocol_names_the_matmul_dtype_each_column_used():
                             run("bc", 0, "float32")])
     text = report.protocol_text(mixed)
     assert "- omiga: bfloat16 (2), float32 (1)" in text and "- bc: float32 (1)" in text
+    # an 'auto' run resumed on another kind of machine trained in stretches (compute_dtypes), and says so
+    stretches = [{"from_step": 0, "dtype": "bfloat16"}, {"from_step": 560_000, "dtype": "float32"}]
+    resumed = report.prepare([{**run("omiga", 0, "float32"), "compute_dtypes": stretches}, run("omiga", 1, "float32")])
+    assert "- omiga: bfloat16 to step 560,000, then float32 (1), float32 (1)" in report.protocol_text(resumed)
 
 
 def test_the_protocol_names_the_policy_distribution_each_column_fitted():

@@ -120,25 +120,35 @@ def test_fit_refuses_to_overwrite_or_resume_a_different_run(tmp_path):
         load_policy(tmp_path / "run")
 
 
-def test_an_auto_dtype_run_resumes_in_the_dtype_it_started_with(tmp_path, monkeypatch):
-    """'auto' is the machine's dtype when a run starts; resumed on a machine that would resolve it otherwise (an
-    AVX2 run resumed on AMX), it trains on in its own dtype, while asking for another dtype names the field."""
+def test_an_auto_dtype_run_resumed_on_another_kind_of_machine_goes_on_in_its_dtype(tmp_path, monkeypatch):
+    """'auto' is the machine's dtype whenever a run (re)starts: an AVX2 run resumed on AMX trains on in bfloat16,
+    and back on AVX2 in float32; the run keeps each stretch, and every other setting still has to match."""
     from omiga import devices
     from omiga.errors import OmigaInputError
     from omiga.train import train
     from omiga.train.checkpoint import read_checkpoint
 
     dataset = make_synthetic_dataset(num_agents=2, episodes=4, seed=4)
+    run = tmp_path / "run"
     monkeypatch.setattr(devices, "has_bf16_matrix_units", lambda: False)
     train(dataset, "omiga", _config(tmp_path, "run", 100), evaluate=False, compute_dtype="auto", **SMALL)
+    assert read_checkpoint(run / CHECKPOINT_NAME)["run"]["compute_dtypes"] == [{"from_step": 0, "dtype": "float32"}]
     monkeypatch.setattr(devices, "has_bf16_matrix_units", lambda: True)
-    result = train(dataset, "omiga", _config(tmp_path, "run", 200), evaluate=False, resume=True,
-                   compute_dtype="auto", **SMALL)
-    assert result.step == 200
-    assert read_checkpoint(tmp_path / "run" / CHECKPOINT_NAME)["run"]["algo_config"]["compute_dtype"] == "float32"
-    with pytest.raises(OmigaInputError, match="algo_config.compute_dtype is 'float32' there, 'bfloat16' now"):
-        train(dataset, "omiga", _config(tmp_path, "run", 300), evaluate=False, resume=True,
-              compute_dtype="bfloat16", **SMALL)
+    with pytest.warns(UserWarning, match="trained its matmuls in float32 so far and goes on in bfloat16 from step 100"):
+        result = train(dataset, "omiga", _config(tmp_path, "run", 200), evaluate=False, resume=True,
+                       compute_dtype="auto", **SMALL)
+    assert result.step == 200 and all(np.isfinite(leaf).all() for leaf in jax.tree_util.tree_leaves(result.state))
+    saved = read_checkpoint(run / CHECKPOINT_NAME)["run"]
+    assert saved["algo_config"]["compute_dtype"] == "bfloat16"
+    assert saved["compute_dtypes"] == [{"from_step": 0, "dtype": "float32"}, {"from_step": 100, "dtype": "bfloat16"}]
+    monkeypatch.setattr(devices, "has_bf16_matrix_units", lambda: False)
+    with pytest.warns(UserWarning, match="in bfloat16 so far and goes on in float32 from step 200"):
+        train(dataset, "omiga", _config(tmp_path, "run", 300), evaluate=False, resume=True, compute_dtype="auto", **SMALL)
+    summary = json.loads((run / "results.json").read_text())["run"]
+    assert [s["dtype"] for s in summary["compute_dtypes"]] == ["float32", "bfloat16", "float32"]
+    assert [s["from_step"] for s in summary["compute_dtypes"]] == [0, 100, 200]
+    with pytest.raises(OmigaInputError, match="algo_config.alpha is 10.0 there, 3.0 now"):
+        train(dataset, "omiga", _config(tmp_path, "run", 400), evaluate=False, resume=True, alpha=3.0, **SMALL)
 
 
 def test_bfloat16_without_matrix_units_warns_that_it_is_emulated(tmp_path, monkeypatch):
@@ -165,7 +175,7 @@ def _cli(capsys, *argv: str) -> tuple[int, str, str]:
 
 def test_cli_train_then_eval_then_resume(tmp_path, capsys, monkeypatch):
     """A real MaMuJoCo round trip on a tiny Hopper-shaped dataset: train, evaluate, re-evaluate, resume (on a
-    machine where OMIGA's default 'auto' dtype resolves otherwise: the run keeps its float32)."""
+    machine where OMIGA's default 'auto' dtype resolves otherwise: the run goes on in bfloat16 from there)."""
     from omiga import devices
     from omiga.train.checkpoint import read_checkpoint
 
@@ -187,10 +197,13 @@ def test_cli_train_then_eval_then_resume(tmp_path, capsys, monkeypatch):
     evaluated = json.loads(stdout)
     np.testing.assert_allclose(evaluated["return_mean"], summary["final"]["return_mean"], rtol=1e-5)
     monkeypatch.setattr(devices, "has_bf16_matrix_units", lambda: True)
-    code, _, err = _cli(capsys, *args[:4], "200", *args[5:], "--resume")
+    with pytest.warns(UserWarning, match="goes on in bfloat16 from step 100"):
+        code, _, err = _cli(capsys, *args[:4], "200", *args[5:], "--resume")
     assert code == 0, err
-    assert json.loads((out / "results.json").read_text())["step"] == 200
-    assert read_checkpoint(out / CHECKPOINT_NAME)["run"]["algo_config"]["compute_dtype"] == "float32"
+    resumed = json.loads((out / "results.json").read_text())
+    assert resumed["step"] == 200 and [h["step"] for h in resumed["history"]] == [50, 100, 150, 200]
+    assert read_checkpoint(out / CHECKPOINT_NAME)["run"]["compute_dtypes"] == \
+        [{"from_step": 0, "dtype": "float32"}, {"from_step": 100, "dtype": "bfloat16"}]
 
 
 def test_a_run_folder_names_no_path_of_the_machine_it_trained_on(tmp_path, monkeypatch):

@@ -5,8 +5,11 @@ A record is written once, atomically, when its run has finished, at
 
 - ``schema``, ``suite``, ``protocol`` ("full" / "reduced" / "custom"), ``cell`` (the cell's slug, e.g.
   ``halfcheetah-6x1-medium-replay/omiga+alpha=2``), ``label`` (algorithm plus overrides, as a table shows it);
-- ``algo``, ``overrides`` (the suite's algorithm overrides), ``algo_config`` (every field, as trained),
-  ``train_config`` (``TrainConfig``'s fields);
+- ``algo``, ``overrides`` (the suite's algorithm overrides), ``algo_config`` (every field, as trained; its
+  ``compute_dtype`` that of the last stretch), ``compute_dtypes`` (the matmul dtype of each stretch of training,
+  ``[{"from_step", "dtype"}, ...]``: more than one where an 'auto' run was resumed on another kind of machine;
+  records before 2026-12-22 lack it and trained in ``algo_config``'s dtype throughout), ``train_config``
+  (``TrainConfig``'s fields);
 - ``dataset``, ``task``, ``quality``, ``env``, ``dataset_checksum``, ``behaviour_return`` ({mean, std, ...}),
   ``behaviour_win_rate`` (SMAX/SMAC only, else null);
 - ``seed``, ``seeds_in_batch`` (the seeds that trained together with it);

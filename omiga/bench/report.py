@@ -300,12 +300,22 @@ def protocol_text(records: list[Record]) -> str:
         (f"\n\n{dtypes}" if dtypes else "")
 
 
+def trained_dtypes(record: Record) -> str | None:
+    """The matmul dtype a run trained with (its config's compute_dtype as resolved), e.g. ``bfloat16``, or its
+    stretches, e.g. ``bfloat16 to step 560,000, then float32`` for an 'auto' run resumed on another kind of
+    machine; None where the record states none."""
+    stretches = record.get("compute_dtypes")
+    if not stretches:
+        return (record.get("algo_config") or {}).get("compute_dtype")
+    return ", then ".join(s["dtype"] + (f" to step {stretches[i + 1]['from_step']:,}" if i + 1 < len(stretches) else "")
+                          for i, s in enumerate(stretches))
+
+
 def dtype_text(records: list[Record]) -> str:
-    """The matmul dtype each column's runs trained with (their config's compute_dtype as resolved), or '' where
-    no record states one: a column's label names it only where the suite sets it, while 'auto' is bfloat16 on
-    some machines and float32 on others."""
-    return _per_column_text(records, lambda r: (r.get("algo_config") or {}).get("compute_dtype"),
-                            "Matmuls in {} in every run.", "Matmul dtype per column (runs)")
+    """The matmul dtype each column's runs trained with (:func:`trained_dtypes`), or '' where no record states
+    one: a column's label names it only where the suite sets it, while 'auto' is bfloat16 on some machines and
+    float32 on others."""
+    return _per_column_text(records, trained_dtypes, "Matmuls in {} in every run.", "Matmul dtype per column (runs)")
 
 
 def policy_text(records: list[Record]) -> str:
@@ -483,7 +493,7 @@ def precision_comparisons(records: list[Record]) -> list[dict[str, Any]]:
     sides: dict[tuple[str, str], dict[str, list[Record]]] = defaultdict(dict)
     for (dataset, column), runs in group(records, "dataset", "column").items():
         dtype = runs[0]["overrides"].get("compute_dtype")
-        if dtype in DTYPES:
+        if dtype in DTYPES and all(trained_dtypes(r) in (None, dtype) for r in runs):  # one dtype throughout
             others = {k: v for k, v in runs[0]["overrides"].items() if k != "compute_dtype"}
             name = " ".join([runs[0]["algo"], *(f"{k}={v}" for k, v in others.items())])
             sides[dataset, name][dtype] = runs

@@ -229,6 +229,8 @@ def _dataset_identity(dataset: str, metadata: dict[str, Any]) -> tuple[str, str]
 
 def cell_records(suite: str, protocol: str, cell: Cell, run_dir: Path, calls: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """One record per seed of a finished run folder; ``calls`` are the folder's completed calls (:data:`WALL_FILE`)."""
+    from omiga.train.fit import compute_dtype_segments
+
     if not _finished(run_dir, cell.protocol.steps):
         raise OmigaInputError(run_dir, "run has not finished: no final evaluation in results.json")
     summary = _results(run_dir)
@@ -240,6 +242,7 @@ def cell_records(suite: str, protocol: str, cell: Cell, run_dir: Path, calls: li
     common = {
         "suite": suite, "protocol": protocol, "cell": cell.slug, "label": cell.label, "algo": cell.algo,
         "overrides": dict(cell.overrides), "algo_config": run["algo_config"],
+        "compute_dtypes": compute_dtype_segments(run),
         # the run folder relative to --runs, not the absolute path it had on the machine that trained it
         "train_config": {**run["train"], "out_dir": cell.run_key},
         "dataset": cell.dataset, "task": task, "quality": quality, "env": metadata["env"],

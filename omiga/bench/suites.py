@@ -124,7 +124,7 @@ class Cell:
         shared by every suite that trains the same thing. The name lists the overrides that change what the
         algorithm would use on this dataset anyway (its default, or the paper's setting for the dataset); the
         digest covers the whole config it trains with (its compute_dtype as asked: an 'auto' cell keeps one folder
-        on every kind of machine and resumes in the dtype it started with), the dataset as given and the protocol's
+        on every kind of machine and resumes in that machine's dtype), the dataset as given and the protocol's
         seeds, steps and evaluations (not ``checkpoint_every``: a resume is bit-exact). So a cell that two suites train alike
         trains once, while a changed default makes new folders rather than resuming runs of the old one (and
         renames the folders of cells that override it: change a default only between sweeps)."""

@@ -72,7 +72,7 @@ def run_train(args: argparse.Namespace) -> int:
         print(f"{args.dataset}: the paper's settings {', '.join(f'{flag_name(k)} {v}' for k, v in defaults.items())} "
               "(a flag overrides them)")
     # the options as given (train() applies the paper's settings and builds the same config): a built config
-    # would carry 'auto' resolved on this machine, where a resumed 'auto' run keeps the dtype it started with
+    # would carry 'auto' resolved on this machine
     result = train(args.dataset, args.algo, config, evaluate=not args.no_eval, resume=args.resume, **chosen)
     summary = json.loads((result.out_dir / "results.json").read_text())
     behaviour = summary["run"]["behaviour_return"]

@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -103,15 +104,28 @@ def resolve_obs_mode(config: TrainConfig, metadata: DatasetMetadata) -> TrainCon
 
 
 def _check_resumable(saved: dict[str, Any], run: dict[str, Any], where: Path) -> None:
+    """Whether ``run`` may continue the checkpoint's ``saved`` run. Only the matmul dtype may differ: the learner
+    state (float32 weights, optimiser and losses) does not depend on it; :func:`compute_dtype_segments` keeps the
+    stretches."""
     for key in ("algo", "algo_config", "learner_spec", "dataset_checksum"):
-        if saved.get(key) != run.get(key):
-            old, new = saved.get(key), run.get(key)
+        old, new = saved.get(key), run.get(key)
+        if key == "algo_config" and isinstance(old, dict) and isinstance(new, dict):
+            old, new = ({k: v for k, v in config.items() if k != "compute_dtype"} for config in (old, new))
+        if old != new:
             fields = [f for f in old if old[f] != new.get(f)] if isinstance(old, dict) and isinstance(new, dict) else []
             detail = "".join(f"; {key}.{f} is {old[f]!r} there, {new.get(f)!r} now" for f in fields[:2])
             raise OmigaInputError(where, f"cannot resume: '{key}' differs from the checkpoint's run{detail}")
     for key in ("batch_size", "seeds", "obs_mode"):
         if saved["train"][key] != run["train"][key]:
             raise OmigaInputError(where, f"cannot resume: train setting '{key}' differs from the checkpoint's run")
+
+
+def compute_dtype_segments(run: dict[str, Any]) -> list[dict[str, Any]]:
+    """The matmul dtype of each stretch of a run (its description, as checkpoints and results.json hold it),
+    ``[{"from_step": 0, "dtype": ...}, ...]``: one stretch, unless the run was resumed in another dtype (an 'auto'
+    run resumed on another kind of machine, or a dtype given anew). A run from before the stretches were kept
+    trained in its config's dtype throughout."""
+    return run.get("compute_dtypes") or [{"from_step": 0, "dtype": run["algo_config"]["compute_dtype"]}]
 
 
 def fit(learner: Learner, dataset: MultiAgentDataset, config: TrainConfig, evaluator: Evaluator | None = None,
@@ -148,10 +162,18 @@ def fit(learner: Learner, dataset: MultiAgentDataset, config: TrainConfig, evalu
         step, history = int(saved["step"]), saved["history"]
         if step > config.steps:
             raise OmigaInputError("--steps", f"checkpoint is at step {step}, beyond the requested {config.steps}")
+        segments, dtype = compute_dtype_segments(saved["run"]), learner.config.compute_dtype
+        if segments[-1]["dtype"] != dtype:
+            segments = [*segments, {"from_step": step, "dtype": dtype}]
+            warnings.warn(f"{checkpoint_path}: the run trained its matmuls in {segments[-2]['dtype']} so far and goes "
+                          f"on in {dtype} from step {step:,} (its results list both, as compute_dtypes)",
+                          UserWarning, stacklevel=2)
+        run["compute_dtypes"] = segments
     elif checkpoint_path.exists():
         raise OmigaInputError(out_dir, "run folder already holds a checkpoint: pass --resume to continue it or choose another --out")
     else:
         states = init_states(learner, init_keys)
+        run["compute_dtypes"] = [{"from_step": 0, "dtype": learner.config.compute_dtype}]
 
     out_dir.mkdir(parents=True, exist_ok=True)
     logger = RunLogger(out_dir, list(config.seeds), resume_step=step if resume else None, tensorboard=config.tensorboard)

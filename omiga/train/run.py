@@ -18,7 +18,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from omiga.algos import algorithm_entry, make_learner, requested_compute_dtype
+from omiga.algos import algorithm_entry, make_learner
 from omiga.algos.base import LearnerSpec
 from omiga.data.format import DatasetMetadata, MultiAgentDataset, load_dataset
 from omiga.datasets.registry import normalised_score, paper_settings, resolve_dataset
@@ -76,16 +76,6 @@ def dataset_defaults(dataset: str | Path | MultiAgentDataset, algo: str, given: 
     return paper_settings(str(dataset), fields)
 
 
-def _keep_runs_dtype(algo: str, overrides: dict[str, Any], checkpoint: Path) -> dict[str, Any]:
-    """``overrides`` with the checkpoint's compute dtype where they ask for 'auto': 'auto' means the dtype of the
-    machine the run started on, so a run resumed on another kind of machine (AMX / AVX2, GPU / CPU) trains on in
-    the dtype it began with and its records state one dtype."""
-    if requested_compute_dtype(algo, overrides) != "auto" or not checkpoint.exists():
-        return overrides
-    saved = read_checkpoint(checkpoint)["run"]["algo_config"].get("compute_dtype")
-    return overrides if saved is None else {**overrides, "compute_dtype": saved}
-
-
 def train(dataset: str | Path | MultiAgentDataset, algo: str = "omiga", config: TrainConfig = TrainConfig(),
           evaluate: bool = True, resume: bool = False, **algo_overrides: Any) -> FitResult:
     """Train ``algo`` on ``dataset`` (file path, registry name or dataset object); returns the fit result.
@@ -93,8 +83,6 @@ def train(dataset: str | Path | MultiAgentDataset, algo: str = "omiga", config: 
     On a registry dataset for which the paper used other settings than its defaults (``PAPER_SETTINGS`` in
     :mod:`omiga.datasets.registry`), those apply unless ``algo_overrides`` set them."""
     algo_overrides = {**dataset_defaults(dataset, algo, algo_overrides), **algo_overrides}
-    if resume:
-        algo_overrides = _keep_runs_dtype(algo, algo_overrides, Path(config.out_dir) / CHECKPOINT_NAME)
     if isinstance(dataset, MultiAgentDataset):
         data, path = dataset, None
     else:
