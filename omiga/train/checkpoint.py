@@ -1,8 +1,8 @@
 """Checkpoints that cannot run code when loaded: msgpack of plain arrays and JSON, written atomically.
 
 A checkpoint holds the run description (JSON), the step, every seed's learner state and RNG key, and
-the evaluation history, so ``--resume`` continues bit-for-bit and ``omiga eval`` can rebuild the
-policy without the dataset.
+the evaluation history, so ``--resume`` continues bit-for-bit (on the same kind of machine, in the same matmul
+dtype) and ``omiga eval`` can rebuild the policy without the dataset.
 """
 
 from __future__ import annotations
