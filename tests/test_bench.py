@@ -200,7 +200,8 @@ def test_sweep_killed_midway_resumes_without_losing_or_duplicating_records(tmp_p
     second = _bench(tiny_suite, runs, records, "--workers", "2")  # the process pool resumes one, starts the other
     output, _ = second.communicate(timeout=600)
     assert second.returncode == 0, output
-    assert "2 cells, 0 already recorded, 0 copied from suites that recorded the same training, 2 finished now, 0 failed" in output
+    assert ("2 cells, 0 already recorded, 0 copied from suites that recorded the same training, 2 finished now, "
+            "0 failed") in output
     files = sorted(records.rglob("*"))
     assert [p.relative_to(records).as_posix() for p in files if p.is_file()] == sorted(
         f"tiny/custom/{c.slug}/seed{s}.json" for c in cells for s in SEEDS)  # nothing else: no temporary files
@@ -229,7 +230,8 @@ def test_sweep_killed_midway_resumes_without_losing_or_duplicating_records(tmp_p
 
     again = _bench(tiny_suite, runs, records)
     output, _ = again.communicate(timeout=300)
-    assert again.returncode == 0 and "2 already recorded, 0 copied from suites that recorded the same training, 0 finished now" in output
+    assert again.returncode == 0
+    assert "2 already recorded, 0 copied from suites that recorded the same training, 0 finished now" in output
     assert len(load_records([records])) == 4
 
     # killed after the final checkpoint but before results.json and the records: re-running trains nothing

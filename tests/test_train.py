@@ -143,7 +143,8 @@ def test_an_auto_dtype_run_resumed_on_another_kind_of_machine_goes_on_in_its_dty
     assert saved["compute_dtypes"] == [{"from_step": 0, "dtype": "float32"}, {"from_step": 100, "dtype": "bfloat16"}]
     monkeypatch.setattr(devices, "has_bf16_matrix_units", lambda: False)
     with pytest.warns(UserWarning, match="in bfloat16 so far and goes on in float32 from step 200"):
-        train(dataset, "omiga", _config(tmp_path, "run", 300), evaluate=False, resume=True, compute_dtype="auto", **SMALL)
+        train(dataset, "omiga", _config(tmp_path, "run", 300), evaluate=False, resume=True, compute_dtype="auto",
+              **SMALL)
     summary = json.loads((run / "results.json").read_text())["run"]
     assert [s["dtype"] for s in summary["compute_dtypes"]] == ["float32", "bfloat16", "float32"]
     assert [s["from_step"] for s in summary["compute_dtypes"]] == [0, 100, 200]

@@ -127,8 +127,8 @@ def shared_records(records_dir: str | Path, suite: str, protocol: str,
 def cell_state(runs_dir: str | Path, records_dir: str | Path, suite: str, protocol: str, cell: Cell) -> str:
     """What a sweep would do with ``cell``, in words: "done", "trained, to be recorded" (e.g. by another suite
     that shares its run folder), "recorded by suite S, to be copied" (the same training, its run folder gone:
-    :func:`shared_records`), "partly trained: step N of M" (it resumes from its checkpoint's step) or "new", the last four with
-    the stale records they will replace."""
+    :func:`shared_records`), "partly trained: step N of M" (it resumes from its checkpoint's step) or "new", the
+    last four with the stale records they will replace."""
     recorded = _recorded_state(records_dir, suite, protocol, cell)
     if recorded == "done":
         return "done"
