@@ -2,10 +2,11 @@
 
 For every name in :data:`omiga.algos.ALGORITHMS`, continuous and discrete, on synthetic data of 1, 3 and
 6 agents (agents with different observation and action sizes; discrete data with masks that forbid some
-actions; each kind on 3 agents and on one of 1 or 6, so that both sizes are covered): finite metrics after a few hundred updates, actions inside [-1, 1] (padded dimensions zero) or
-among the available ones, checkpoint save / load giving identical actions, the same seed giving identical
-numbers, a seed's numbers independent of the seeds vmapped beside it, and a bit-exact resume. A new algorithm is
-covered by registering it; nothing here names one.
+actions; each kind on 3 agents and on one of 1 or 6, so that both sizes are covered): finite metrics after a
+few hundred updates, the logged return estimates inside the bounds the rewards allow, actions inside [-1, 1]
+(padded dimensions zero) or among the available ones, checkpoint save / load giving identical actions, the
+same seed giving identical numbers, a seed's numbers independent of the seeds vmapped beside it, and a
+bit-exact resume. A new algorithm is covered by registering it; nothing here names one.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from helpers import make_synthetic_dataset
 
 from omiga.algos import ALGORITHMS, algorithm_entry, make_learner
 from omiga.train.fit import TrainConfig, fit
+from omiga.train.health import value_bounds, value_checks
 from omiga.train.loop import init_states, seed_keys
 from omiga.train.run import load_policy
 from omiga.train.sampler import learner_spec, sample_batch, to_device
@@ -59,6 +61,18 @@ def _check_metrics_finite(name: str, out_dir) -> None:
     for row in rows:
         for key, value in row.items():
             assert math.isfinite(float(value)), f"{name}: metric {key} = {value} at step {row['step']}"
+
+
+def _check_return_estimates(name: str, learner, dataset, out_dir, seeds: list[int]) -> None:
+    """Every learner with a discount (a TD critic) names the metrics that estimate the team's return, it logs
+    them, and a short run on the synthetic data stays inside the bounds its rewards allow."""
+    assert bool(learner.return_estimates) == hasattr(learner.config, "gamma"), name
+    header = next(csv.reader((out_dir / "metrics.csv").open()))
+    assert set(learner.return_estimates) <= set(header), f"{name} does not log {learner.return_estimates}"
+    if learner.return_estimates:
+        bounds = value_bounds((float(dataset.reward.min()), float(dataset.reward.max())), learner.config.gamma)
+        checks = value_checks(out_dir / "metrics.csv", seeds, learner.return_estimates, bounds)
+        assert [c["diverged_at"] for c in checks.values()] == [None] * len(seeds), f"{name}: {checks}"
 
 
 @functools.partial(jax.jit, static_argnums=(0, 5))
@@ -98,6 +112,7 @@ def test_algorithm_contract(name: str, discrete: bool, tmp_path):
 
     straight = fit(learner, dataset, _config(tmp_path, "straight", STEPS))
     _check_metrics_finite(name, straight.out_dir)
+    _check_return_estimates(name, learner, dataset, straight.out_dir, [0, 3])
 
     # Same seed, same numbers: an interrupted run resumed from its checkpoint ends bit-identical.
     half = fit(learner, dataset, _config(tmp_path, "split", CHUNK))

@@ -213,6 +213,13 @@ def test_sweep_killed_midway_resumes_without_losing_or_duplicating_records(tmp_p
             assert record["task"] == "Hopper-3x1" and record["quality"] == "custom"
             assert record["train_seconds"] > 0 and record["iterations_per_s"] > 0
             assert not Path(record["train_config"]["out_dir"]).is_absolute()
+            # the critic's return estimate checked against the bounds of the data's rewards, BC having none
+            check = record["value_check"]
+            if cell.algo == "bc":
+                assert check is None
+            else:
+                assert check["metrics"] == ["q_tot"] and check["diverged_at"] is None
+                assert check["bounds"][0] <= 0.0 < check["bounds"][1] and check["limits"][1] > check["bounds"][1]
     # the interrupted run resumed from its checkpoint: the same numbers as an uninterrupted one
     clean = run_sweep(suite, "custom", tmp_path / "clean-runs", tmp_path / "clean-records", progress=False,
                       cells=[cells[0]])

@@ -526,3 +526,37 @@ def test_the_report_says_which_cells_trained_with_the_papers_setting_for_their_d
     stale = report.prepare([run("smax-6h_vs_8z-poor-lite", s, 10.0) for s in SEEDS])
     assert "omiga: alpha=10.0, not the paper's 2.0 (recorded before that setting applied)" in report.paper_settings_text(stale)
     assert report.paper_settings_text(report.prepare([run("smax-6h_vs_8z-good-lite", 0, 10.0)])) == ""
+
+
+def _with_check(record: dict[str, Any], diverged_at: int | None = None, value: float | None = None) -> dict[str, Any]:
+    return {**record, "value_check": {"metrics": ["q_tot"], "bounds": [0.0, 400.0], "limits": [-40.0, 440.0],
+                                      "diverged_at": diverged_at, "metric": None if diverged_at is None else "q_tot",
+                                      "value": value}}
+
+
+def test_seeds_whose_critic_diverged_are_marked_and_listed_under_their_table() -> None:
+    """A seed whose return estimate left the bounds of its rewards marks its cell, in the table and against the
+    data, and is listed with the step and the estimate; records without the check are counted, not guessed."""
+    omiga = [_with_check(make_record("ablation-w", "hopper-3x1-medium-lite", "omiga", s),
+                         *((668_000, 475.9) if s == 1 else ())) for s in SEEDS]
+    bc = [make_record("ablation-w", "hopper-3x1-medium-lite", "bc", s) for s in SEEDS]
+    records = report.prepare(omiga + bc)
+    (row,) = [line for line in report.results_table(records).splitlines() if line.startswith("| hopper")]
+    cells = dict(zip(report.column_order(records), (cell.strip("*") for cell in row.strip("| ").split(" | ")[2:])))
+    assert cells["omiga"].endswith(f" {report.DIVERGED_MARK}") and report.DIVERGED_MARK not in cells["bc"]
+    text = report.divergence_text(records)
+    assert "1 of the 3 seeds checked diverged (3 more have no check: no critic, or recorded before" in text
+    final = final_return("hopper-3x1-medium-lite", "omiga", 1)
+    assert text.endswith(f":\n\n- hopper-3x1-medium-lite, omiga, seed 1: mean q_tot 475.9 at step 668,000, bounds "
+                         f"[0.0, 400.0]; final return {final:.1f}")
+    (versus,) = [line for line in report.omiga_against_data_and_bc(records).splitlines() if line.startswith("| hopper")]
+    omiga_cell, bc_cell = versus.strip("| ").split(" | ")[3:5]
+    assert omiga_cell.endswith(f" {report.DIVERGED_MARK}") and report.DIVERGED_MARK not in bc_cell
+
+    healthy = report.prepare([_with_check(r) for r in omiga] + bc)
+    assert report.DIVERGED_MARK not in report.results_table(healthy)
+    assert "0 of the 3 seeds checked diverged (3 more" in report.divergence_text(healthy)
+    assert report.divergence_text(report.prepare(bc)) is None
+    non_finite = report.prepare([_with_check(omiga[0], 2000, "nan")])
+    assert report.divergence_text(non_finite).splitlines()[-1].startswith("- hopper-3x1-medium-lite, omiga, seed 0: "
+                                                                         "mean q_tot nan at step 2,000")

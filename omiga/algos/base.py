@@ -167,6 +167,9 @@ class Learner(Protocol):
     """What :mod:`omiga.train` needs from an algorithm (see the module docstring)."""
 
     name: ClassVar[str]
+    return_estimates: ClassVar[tuple[str, ...]]
+    """Logged metrics that estimate the team's discounted return of the data's actions (a mean Q_tot over the
+    batch), which the rewards bound (:mod:`omiga.train.health`); none for a learner without a critic."""
     spec: LearnerSpec
     config: Any
 

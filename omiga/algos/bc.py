@@ -55,6 +55,7 @@ class BC(LikelihoodPolicyLearner):
     """Behaviour cloning on the :class:`omiga.algos.base.Learner` interface."""
 
     name: ClassVar[str] = "bc"
+    return_estimates: ClassVar[tuple[str, ...]] = ()  # no critic
 
     def __init__(self, spec: LearnerSpec, config: BCConfig = BCConfig()):
         self.spec, self.config = spec, config

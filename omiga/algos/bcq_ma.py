@@ -170,6 +170,7 @@ class BcqMa:
     """BCQ-MA on the :class:`omiga.algos.base.Learner` interface (continuous or discrete by ``spec``)."""
 
     name: ClassVar[str] = "bcq-ma"
+    return_estimates: ClassVar[tuple[str, ...]] = ("q_tot",)
 
     def __init__(self, spec: LearnerSpec, config: BcqMaConfig = BcqMaConfig()):
         self.spec, self.config = spec, config

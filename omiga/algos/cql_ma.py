@@ -122,6 +122,7 @@ class CQLMA:
     """CQL-MA on the :class:`omiga.algos.base.Learner` interface."""
 
     name: ClassVar[str] = "cql-ma"
+    return_estimates: ClassVar[tuple[str, ...]] = ("q_tot",)
 
     def __init__(self, spec: LearnerSpec, config: CQLMAConfig = CQLMAConfig()):
         self.spec, self.config = spec, config

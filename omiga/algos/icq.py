@@ -143,6 +143,7 @@ class Icq(LikelihoodPolicyLearner):
     """ICQ-MA on the :class:`omiga.algos.base.Learner` interface."""
 
     name: ClassVar[str] = "icq"
+    return_estimates: ClassVar[tuple[str, ...]] = ("q_tot",)
 
     def __init__(self, spec: LearnerSpec, config: IcqConfig = IcqConfig()):
         self.spec, self.config = spec, config

@@ -192,6 +192,7 @@ class Omar:
     """OMAR on the :class:`omiga.algos.base.Learner` interface."""
 
     name: ClassVar[str] = "omar"
+    return_estimates: ClassVar[tuple[str, ...]] = ("q_mean",)  # each independent Q_i is trained on the team reward
 
     def __init__(self, spec: LearnerSpec, config: OmarConfig = OmarConfig()):
         self.spec, self.config = spec, config

@@ -98,6 +98,7 @@ class Omiga(LikelihoodPolicyLearner):
     """OMIGA on the :class:`omiga.algos.base.Learner` interface."""
 
     name: ClassVar[str] = "omiga"
+    return_estimates: ClassVar[tuple[str, ...]] = ("q_tot",)
 
     def __init__(self, spec: LearnerSpec, config: OmigaConfig = OmigaConfig()):
         self.spec, self.config = spec, config

@@ -16,6 +16,9 @@ A record is written once, atomically, when its run has finished, at
 - ``evaluations``: a list of {``step``, ``return_mean``, ``return_std``, ``normalised_score``, ``win_rate``}
   (score and win rate null where they do not apply), the last one being ``final``;
 - ``final``: the last evaluation;
+- ``value_check``: whether the seed's critic diverged (:func:`omiga.train.health.value_checks`: the logged return
+  estimates against the bounds the data's rewards allow, and the first step outside them), null for an algorithm
+  without a critic; records before 2026-12-22 lack it;
 - ``iterations_per_s`` (gradient steps per second of this seed's batch, training only: the median of the
   logged rates, robust to a suspended or briefly overloaded stretch),
   ``train_seconds``, ``wall_seconds`` (the cell's, all calls together; a call killed midway counts up

@@ -47,6 +47,7 @@ ABLATION_SUITE = "ablation-w"
 DTYPES = ("float32", "bfloat16")
 SIGNIFICANCE = 0.05
 STALE_MARK = "†"   # a cell trained with an earlier config than it trains with now (:func:`stale_differences`)
+DIVERGED_MARK = "‡"   # a cell with a seed whose critic diverged (:func:`diverged`)
 SETTLE_WINDOW = 3   # evaluations compared with the ones before them to tell whether returns have levelled off
 # Aggregates of a [runs, datasets] matrix of normalised scores (0-100, so the optimality gap's threshold is 100).
 AGGREGATES: dict[str, Callable[[np.ndarray], float]] = {
@@ -239,6 +240,8 @@ def cell_text(runs: list[Record], expected: int) -> str:
         text += f" ({len(runs)} seed{'s' if len(runs) > 1 else ''})"
     if is_stale(runs):
         text += f" {STALE_MARK}"
+    if any(diverged(r) for r in runs):
+        text += f" {DIVERGED_MARK}"
     return text
 
 
@@ -278,6 +281,38 @@ def stale_text(records: list[Record]) -> str | None:
         return None
     return (f"{STALE_MARK} Stale: trained with another config than the cell trains with now (a default or a paper "
             "setting changed since), so the next `omiga bench` of the suite trains it again:\n\n" + "\n".join(lines))
+
+
+def diverged(record: Record) -> bool:
+    """Whether the record's critic left the bounds its rewards allow (:mod:`omiga.train.health`)."""
+    return (record.get("value_check") or {}).get("diverged_at") is not None
+
+
+def divergence_text(records: list[Record]) -> str | None:
+    """Which seeds' critics diverged (:data:`DIVERGED_MARK`), with the step, estimate and bounds, out of how many
+    were checked; None where no record of the table carries the check."""
+    checked = [r for r in records if r.get("value_check")]
+    if not checked:
+        return None
+    order, columns = dataset_order(records), column_order(records)
+    flagged = sorted((r for r in checked if diverged(r)),
+                     key=lambda r: (order.index(r["dataset"]), columns.index(r["column"]), r["seed"]))
+    unchecked = len(records) - len(checked)
+    lines = [f"- {r['dataset']}, {r['column']}, seed {r['seed']}: mean {r['value_check']['metric']} "
+             f"{_number(r['value_check']['value'])} at step {r['value_check']['diverged_at']:,}, bounds "
+             f"[{r['value_check']['bounds'][0]:.1f}, {r['value_check']['bounds'][1]:.1f}]; final return "
+             f"{r['final']['return_mean']:.1f}" for r in flagged]
+    return (f"{DIVERGED_MARK} Diverged critics: a seed whose logged estimate of the team's discounted return of the "
+            "data's actions left the bounds every such return lies in, [min(0, r_min), max(0, r_max)] / (1 - gamma) "
+            "for the data's rewards, by more than a tenth of their width (`omiga.train.health`). "
+            f"{len(flagged)} of the {len(checked)} seeds checked diverged"
+            + (f" ({unchecked} more have no check: no critic, or recorded before the check existed)"
+               if unchecked else "")
+            + (":\n\n" + "\n".join(lines) if lines else "."))
+
+
+def _number(value: float | str) -> str:
+    return value if isinstance(value, str) else f"{value:.4g}"
 
 
 def protocol_text(records: list[Record]) -> str:
@@ -459,7 +494,8 @@ def against(mean_difference: float, p: float, above: str, below: str, level: str
 def omiga_against_data_and_bc(records: list[Record]) -> str | None:
     """Per dataset with both an ``omiga`` and a ``bc`` column (no overrides): whether OMIGA's final return is
     above its data's mean episode return (one-sample t-test over seeds) and above BC's (Welch's t-test), each
-    side marked :data:`STALE_MARK` where stale; None when no dataset has both."""
+    side marked :data:`STALE_MARK` where stale and :data:`DIVERGED_MARK` where a seed diverged; None when no
+    dataset has both."""
     cells = group(records, "dataset", "column")
     rows = []
     for dataset in dataset_order(records):
@@ -471,6 +507,7 @@ def omiga_against_data_and_bc(records: list[Record]) -> str | None:
         _, p_bc, _ = welch(omiga, bc)
         steps = cells[dataset, "omiga"][0]["final"]["step"]
         marked = {c: _pm(values) + (f" {STALE_MARK}" if is_stale(cells[dataset, c]) else "")
+                  + (f" {DIVERGED_MARK}" if any(diverged(r) for r in cells[dataset, c]) else "")
                   for c, values in (("omiga", omiga), ("bc", bc))}
         rows.append(_row([dataset, f"{steps:,}", f"{data:.1f}", marked["omiga"], marked["bc"],
                           against(omiga.mean() - data, p_data, "above its data", "below its data", "level with its data"),
@@ -481,7 +518,9 @@ def omiga_against_data_and_bc(records: list[Record]) -> str | None:
             "episode return; against BC: Welch's t-test. Two-sided, at p < "
             f"{SIGNIFICANCE}; with 2 or 3 seeds only large differences show."
             + (f" {STALE_MARK}: a stale cell, as in the table above; its comparison is with a config the suite no "
-               "longer trains." if any(STALE_MARK in row for row in rows) else "") + "\n\n"
+               "longer trains." if any(STALE_MARK in row for row in rows) else "")
+            + (f" {DIVERGED_MARK}: a seed's critic diverged, as listed under the table above; its final return is "
+               "in the mean." if any(DIVERGED_MARK in row for row in rows) else "") + "\n\n"
             + "\n".join([_row(["dataset", "steps", "data", "OMIGA", "BC", "OMIGA vs data", "OMIGA vs BC"]),
                           "|---|---:|---:|---:|---:|---|---|", *rows]))
 
@@ -752,8 +791,8 @@ def table_section(suite: str, protocol: str, records: list[Record], out_dir: Pat
     """One table's section of the README; writes its figures under ``out_dir/<suite>-<protocol>/``."""
     folder = f"{suite}-{protocol}".replace("/", "_")
     parts = [f"## {suite} ({protocol} protocol)", protocol_text(records), results_table(records)]
-    parts += [t for t in (stale_text(records), settings_text(records), paper_settings_text(records),
-                          published_table(records)) if t]
+    parts += [t for t in (stale_text(records), divergence_text(records), settings_text(records),
+                          paper_settings_text(records), published_table(records)) if t]
     lines, metric = alpha_lines(records)
     if lines:
         figures.save_figure(figures.alpha_figure(f"{folder}: final {metric} against alpha", lines, metric),

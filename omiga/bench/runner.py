@@ -259,8 +259,23 @@ def cell_records(suite: str, protocol: str, cell: Cell, run_dir: Path, calls: li
                 "normalised_score": entry["normalised_score"][i] if "normalised_score" in entry else None,
                 "win_rate": entry["win_rate"][i] if "win_rate" in entry else None}
 
+    checks = _value_checks(cell, run, run_dir)
     return [{**common, "seed": seed, "evaluations": [evaluation(e, i) for e in summary["history"]],
-             "final": evaluation(summary["final"], i)} for i, seed in enumerate(cell.protocol.seeds)]
+             "final": evaluation(summary["final"], i), "value_check": checks.get(seed)}
+            for i, seed in enumerate(cell.protocol.seeds)]
+
+
+def _value_checks(cell: Cell, run: dict[str, Any], run_dir: Path) -> dict[int, dict[str, Any]]:
+    """Per seed, whether the cell's critic diverged (:func:`omiga.train.health.value_checks`); empty where the
+    algorithm logs no return estimate (BC) or the run predates ``reward_range`` in its description."""
+    from omiga.algos import algorithm_entry
+    from omiga.train.health import value_bounds, value_checks
+
+    metrics = algorithm_entry(cell.algo).learner.return_estimates
+    gamma, reward_range = run["algo_config"].get("gamma"), run.get("reward_range")
+    if not metrics or gamma is None or reward_range is None or not (run_dir / "metrics.csv").exists():
+        return {}
+    return value_checks(run_dir / "metrics.csv", cell.protocol.seeds, metrics, value_bounds(reward_range, gamma))
 
 
 def train_cell(suite: str, protocol: str, cell: Cell, run_dir: str) -> list[dict[str, Any]]:
