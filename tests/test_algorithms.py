@@ -14,6 +14,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import functools
+import json
 import math
 
 import jax
@@ -69,8 +70,10 @@ def _check_return_estimates(name: str, learner, dataset, out_dir, seeds: list[in
     assert bool(learner.return_estimates) == hasattr(learner.config, "gamma"), name
     header = next(csv.reader((out_dir / "metrics.csv").open()))
     assert set(learner.return_estimates) <= set(header), f"{name} does not log {learner.return_estimates}"
+    reward_range = json.loads((out_dir / "results.json").read_text())["run"]["reward_range"]
+    assert reward_range == [float(dataset.reward.min()), float(dataset.reward.max())]
     if learner.return_estimates:
-        bounds = value_bounds((float(dataset.reward.min()), float(dataset.reward.max())), learner.config.gamma)
+        bounds = value_bounds(reward_range, learner.config.gamma)
         checks = value_checks(out_dir / "metrics.csv", seeds, learner.return_estimates, bounds)
         assert [c["diverged_at"] for c in checks.values()] == [None] * len(seeds), f"{name}: {checks}"
 

@@ -4,12 +4,14 @@ logged step where a seed's return estimate leaves them, read from a run's metric
 from __future__ import annotations
 
 import csv
+import warnings
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from omiga.train.health import divergence_limits, value_bounds, value_checks
+from omiga.train.logger import RunLogger
 
 
 def test_bounds_hold_every_discounted_return_of_bounded_rewards() -> None:
@@ -59,3 +61,18 @@ def test_the_earliest_of_several_estimates_names_the_step(tmp_path: Path) -> Non
         writer.writerows([[1000, 0, 10.0, 10.0], [2000, 0, 10.0, 900.0], [3000, 0, 900.0, 900.0]])
     check = value_checks(path, [0], ["q_a", "q_b"], (0.0, 100.0))[0]
     assert (check["diverged_at"], check["metric"], check["value"]) == (2000, "q_b", 900.0)
+
+
+def test_training_warns_once_when_an_estimate_leaves_its_limits(tmp_path: Path) -> None:
+    """The run's logger names the metric, step, seed and value the first time a seed's estimate leaves the
+    limits, and says nothing of later steps or of estimates inside them."""
+    logger = RunLogger(tmp_path, seeds=[0, 1], tensorboard=False, value_limits={"q_tot": (-40.0, 440.0)})
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        for step, values in ((1000, [-5.0, 300.0]), (2000, [210.0, 900.0]), (3000, [220.0, 5e4])):
+            logger.log_metrics(step, {"q_tot": np.array(values), "q_loss": np.array([1.0, 2.0])}, 10.0)
+    logger.close()
+    (warning,) = caught
+    assert issubclass(warning.category, RuntimeWarning)
+    assert "q_tot at step 2000 (seed 1: 900) is outside [-40, 440]" in str(warning.message)
+    assert "the critic diverged there" in str(warning.message)

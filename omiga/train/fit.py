@@ -27,6 +27,7 @@ from omiga.errors import OmigaInputError
 from omiga.progress import progress_bar
 from omiga.train.checkpoint import read_checkpoint, restore_state, save_checkpoint
 from omiga.train.evaluate import EvaluationResult, Evaluator
+from omiga.train.health import return_limits
 from omiga.train.logger import RunLogger
 from omiga.train.loop import init_states, make_train_chunk, seed_keys, state_template
 from omiga.train.sampler import to_device
@@ -149,7 +150,9 @@ def fit(learner: Learner, dataset: MultiAgentDataset, config: TrainConfig, evalu
     run = {"algo": getattr(learner, "registry_name", learner.name),
            "algo_config": json_ready(dataclasses.asdict(learner.config)),
            "learner_spec": json_ready(dataclasses.asdict(learner.spec)),
-           "train": json_ready(dataclasses.asdict(config)), **(run_info or {})}
+           "train": json_ready(dataclasses.asdict(config)),
+           # what bounds the critic's return estimates (omiga.train.health)
+           "reward_range": [float(np.min(dataset.reward)), float(np.max(dataset.reward))], **(run_info or {})}
     init_keys, train_keys = seed_keys(config.seeds)
     step, history = 0, []
     if resume:
@@ -176,7 +179,8 @@ def fit(learner: Learner, dataset: MultiAgentDataset, config: TrainConfig, evalu
         run["compute_dtypes"] = [{"from_step": 0, "dtype": learner.config.compute_dtype}]
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    logger = RunLogger(out_dir, list(config.seeds), resume_step=step if resume else None, tensorboard=config.tensorboard)
+    logger = RunLogger(out_dir, list(config.seeds), resume_step=step if resume else None, tensorboard=config.tensorboard,
+                       value_limits=return_limits(learner, run["reward_range"]))
     chunk = config.chunk_size()
     train_chunk = make_train_chunk(learner, config.batch_size, chunk)
     final_evaluation: EvaluationResult | None = None

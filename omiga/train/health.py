@@ -22,6 +22,8 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 MARGIN = 0.1
 """How far, as a fraction of the bounds' width, a return estimate must leave the bounds to count as diverged."""
 
@@ -39,10 +41,26 @@ def divergence_limits(bounds: tuple[float, float], margin: float = MARGIN) -> tu
     return bounds[0] - slack, bounds[1] + slack
 
 
+def return_limits(learner: Any, reward_range: Sequence[float]) -> dict[str, tuple[float, float]]:
+    """The :func:`divergence_limits` of each of ``learner``'s ``return_estimates`` for rewards in ``reward_range``
+    (none for a learner without a discount)."""
+    gamma = getattr(learner.config, "gamma", None)
+    if gamma is None:
+        return {}
+    limits = divergence_limits(value_bounds(reward_range, gamma))
+    return {metric: limits for metric in learner.return_estimates}
+
+
+def outside(values: Any, limits: tuple[float, float]) -> Any:
+    """Which of ``values`` (an array) are not finite or lie outside ``limits``."""
+    values = np.asarray(values, dtype=np.float64)
+    return ~((values >= limits[0]) & (values <= limits[1]))
+
+
 def first_out_of_limits(points: Iterable[tuple[int, float]], limits: tuple[float, float]) -> tuple[int, float] | None:
     """The first (step, value) of ``points`` (in step order) that is not finite or lies outside ``limits``."""
     for step, value in sorted(points):
-        if not math.isfinite(value) or not limits[0] <= value <= limits[1]:
+        if outside(value, limits):
             return step, value
     return None
 

@@ -4,7 +4,8 @@ On ``--resume`` rows logged after the checkpoint's step are dropped (they will b
 TensorBoard purges its events past that step, so a resumed run's logs read as one uninterrupted run.
 A metric that turns NaN or infinite (a diverging critic) is written to ``metrics.csv`` as it is, warned about
 once per metric naming the step and seeds, and left out of TensorBoard, whose writer would otherwise print a
-message naming nothing at every log step.
+message naming nothing at every log step. A return estimate that leaves the limits its data's rewards allow
+(:mod:`omiga.train.health`) is warned about once per metric in the same way: the critic diverged there.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import numpy as np
 from tensorboardX import SummaryWriter
 
 from omiga.fileio import write_atomic
+from omiga.train.health import outside
 
 
 def _truncate_csv(path: Path, last_step: int) -> None:
@@ -39,7 +41,8 @@ def _truncate_csv(path: Path, last_step: int) -> None:
 class RunLogger:
     """Writes ``metrics.csv`` (step, seed, metric...), ``evaluations.csv`` and ``tb/seed_<s>/`` under ``out_dir``."""
 
-    def __init__(self, out_dir: str | Path, seeds: list[int], resume_step: int | None = None, tensorboard: bool = True):
+    def __init__(self, out_dir: str | Path, seeds: list[int], resume_step: int | None = None, tensorboard: bool = True,
+                 value_limits: dict[str, tuple[float, float]] | None = None):
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.seeds = list(seeds)
@@ -54,6 +57,8 @@ class RunLogger:
         self.writers = ([SummaryWriter(str(self.out_dir / "tb" / f"seed_{s}"), purge_step=resume_step) for s in self.seeds]
                         if tensorboard else [])
         self._non_finite: set[str] = set()
+        self.value_limits = dict(value_limits or {})
+        self._diverged: set[str] = set()
 
     def _append(self, path: Path, header: list[str], rows: list[list[Any]]) -> None:
         new = not path.exists()
@@ -74,6 +79,14 @@ class RunLogger:
                 seeds = [s for s, ok in zip(self.seeds, finite[n]) if not ok]
                 warnings.warn(f"{self.metrics_path}: {n} is not finite at step {step} (seeds {seeds}): training "
                               "diverged there", RuntimeWarning, stacklevel=2)
+        for n, limits in self.value_limits.items():
+            out = outside(metrics[n], limits) if n in metrics else np.zeros(len(self.seeds), bool)
+            if out.any() and n not in self._diverged:
+                self._diverged.add(n)
+                found = ", ".join(f"seed {s}: {float(metrics[n][i]):.4g}" for i, s in enumerate(self.seeds) if out[i])
+                warnings.warn(f"{self.metrics_path}: {n} at step {step} ({found}) is outside [{limits[0]:.4g}, "
+                              f"{limits[1]:.4g}], where the data's rewards bound every discounted return (with a "
+                              "margin, omiga.train.health): the critic diverged there", RuntimeWarning, stacklevel=2)
         for i, writer in enumerate(self.writers):
             for n in names:
                 if finite[n][i]:

@@ -104,9 +104,7 @@ def train(dataset: str | Path | MultiAgentDataset, algo: str = "omiga", config: 
     # machine: run folders and their checkpoints move between machines (a resumed sweep, a Ray node)
     run_info = {"dataset": None if path is None else str(dataset), "dataset_checksum": data.checksum(),
                 "dataset_metadata": dataclasses.asdict(data.metadata),
-                "behaviour_return": data.return_stats(),
-                # what bounds the critics' return estimates (omiga.train.health)
-                "reward_range": [float(np.min(data.reward)), float(np.max(data.reward))]}
+                "behaviour_return": data.return_stats()}
     won = data.metadata.extra.get("episode_won")
     if won:  # SMAX datasets record which episodes their behaviour policy won
         run_info["behaviour_win_rate"] = sum(won) / len(won)
