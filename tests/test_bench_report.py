@@ -546,6 +546,7 @@ def test_seeds_whose_critic_diverged_are_marked_and_listed_under_their_table() -
     assert cells["omiga"].endswith(f" {report.DIVERGED_MARK}") and report.DIVERGED_MARK not in cells["bc"]
     text = report.divergence_text(records)
     assert "1 of the 3 seeds checked diverged (3 more have no check: no critic, or recorded before" in text
+    assert "by more than 10% of their width" in text  # the margin the records' limits were drawn with
     final = final_return("hopper-3x1-medium-lite", "omiga", 1)
     assert text.endswith(f":\n\n- hopper-3x1-medium-lite, omiga, seed 1: mean q_tot 475.9 at step 668,000, bounds "
                          f"[0.0, 400.0]; final return {final:.1f}")
@@ -557,6 +558,8 @@ def test_seeds_whose_critic_diverged_are_marked_and_listed_under_their_table() -
     assert report.DIVERGED_MARK not in report.results_table(healthy)
     assert "0 of the 3 seeds checked diverged (3 more" in report.divergence_text(healthy)
     assert report.divergence_text(report.prepare(bc)) is None
+    wider = {**omiga[1], "value_check": {**omiga[1]["value_check"], "limits": [-100.0, 500.0]}}
+    assert "by more than 10% or 25% of their width" in report.divergence_text(report.prepare([omiga[0], wider]))
     non_finite = report.prepare([_with_check(omiga[0], 2000, "nan")])
     assert report.divergence_text(non_finite).splitlines()[-1].startswith("- hopper-3x1-medium-lite, omiga, seed 0: "
                                                                          "mean q_tot nan at step 2,000")

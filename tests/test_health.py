@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from omiga.train.health import divergence_limits, value_bounds, value_checks
+from omiga.train.health import checked_bounds, divergence_limits, value_bounds, value_checks
 from omiga.train.logger import RunLogger
 
 
@@ -28,6 +28,15 @@ def test_bounds_hold_every_discounted_return_of_bounded_rewards() -> None:
         extreme = r_max if r_max > 0 else r_min
         assert float(np.sum(np.full(5000, extreme) * 0.99 ** np.arange(5000))) == pytest.approx(extreme * 100, rel=1e-6)
     assert divergence_limits((0.0, 400.0)) == pytest.approx((-40.0, 440.0))
+
+
+def test_nothing_is_checked_without_an_estimate_a_discount_or_a_reward_range() -> None:
+    """BC logs no return estimate, a learner may have no discount, and a run described before reward_range was
+    stored has none: each has no bounds, rather than bounds guessed from something else."""
+    assert checked_bounds(["q_tot"], 0.99, (-1.0, 4.0)) == pytest.approx(value_bounds((-1.0, 4.0), 0.99))
+    assert checked_bounds([], 0.99, (-1.0, 4.0)) is None
+    assert checked_bounds(["q_tot"], None, (-1.0, 4.0)) is None
+    assert checked_bounds(["q_tot"], 0.99, None) is None
 
 
 def _write_metrics(path: Path, rows: list[tuple[int, int, float]]) -> Path:

@@ -298,17 +298,24 @@ def divergence_text(records: list[Record]) -> str | None:
     flagged = sorted((r for r in checked if diverged(r)),
                      key=lambda r: (order.index(r["dataset"]), columns.index(r["column"]), r["seed"]))
     unchecked = len(records) - len(checked)
+    margins = " or ".join(f"{m:.0%}" for m in sorted({_margin(r["value_check"]) for r in checked}))
     lines = [f"- {r['dataset']}, {r['column']}, seed {r['seed']}: mean {r['value_check']['metric']} "
              f"{_number(r['value_check']['value'])} at step {r['value_check']['diverged_at']:,}, bounds "
              f"[{r['value_check']['bounds'][0]:.1f}, {r['value_check']['bounds'][1]:.1f}]; final return "
              f"{r['final']['return_mean']:.1f}" for r in flagged]
     return (f"{DIVERGED_MARK} Diverged critics: a seed whose logged estimate of the team's discounted return of the "
             "data's actions left the bounds every such return lies in, [min(0, r_min), max(0, r_max)] / (1 - gamma) "
-            "for the data's rewards, by more than a tenth of their width (`omiga.train.health`). "
+            f"for the data's rewards, by more than {margins} of their width (`omiga.train.health`). "
             f"{len(flagged)} of the {len(checked)} seeds checked diverged"
             + (f" ({unchecked} more have no check: no critic, or recorded before the check existed)"
                if unchecked else "")
             + (":\n\n" + "\n".join(lines) if lines else "."))
+
+
+def _margin(check: dict[str, Any]) -> float:
+    """How far, as a fraction of the bounds' width, the check's limits lie beyond its bounds."""
+    (low, high), (_, limit) = check["bounds"], check["limits"]
+    return round((limit - high) / (high - low), 6) if high > low else 0.0
 
 
 def _number(value: float | str) -> str:

@@ -269,13 +269,13 @@ def _value_checks(cell: Cell, run: dict[str, Any], run_dir: Path) -> dict[int, d
     """Per seed, whether the cell's critic diverged (:func:`omiga.train.health.value_checks`); empty where the
     algorithm logs no return estimate (BC) or the run predates ``reward_range`` in its description."""
     from omiga.algos import algorithm_entry
-    from omiga.train.health import value_bounds, value_checks
+    from omiga.train.health import checked_bounds, value_checks
 
     metrics = algorithm_entry(cell.algo).learner.return_estimates
-    gamma, reward_range = run["algo_config"].get("gamma"), run.get("reward_range")
-    if not metrics or gamma is None or reward_range is None or not (run_dir / "metrics.csv").exists():
+    bounds = checked_bounds(metrics, run["algo_config"].get("gamma"), run.get("reward_range"))
+    if bounds is None or not (run_dir / "metrics.csv").exists():
         return {}
-    return value_checks(run_dir / "metrics.csv", cell.protocol.seeds, metrics, value_bounds(reward_range, gamma))
+    return value_checks(run_dir / "metrics.csv", cell.protocol.seeds, metrics, bounds)
 
 
 def train_cell(suite: str, protocol: str, cell: Cell, run_dir: str) -> list[dict[str, Any]]:

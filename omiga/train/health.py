@@ -41,14 +41,20 @@ def divergence_limits(bounds: tuple[float, float], margin: float = MARGIN) -> tu
     return bounds[0] - slack, bounds[1] + slack
 
 
+def checked_bounds(metrics: Sequence[str], gamma: float | None,
+                   reward_range: Sequence[float] | None) -> tuple[float, float] | None:
+    """The :func:`value_bounds` that ``metrics`` are checked against; None where there is nothing to check: no
+    return estimate (BC), no discount, or no ``reward_range`` (a run described before it was stored)."""
+    if not metrics or gamma is None or reward_range is None:
+        return None
+    return value_bounds(reward_range, gamma)
+
+
 def return_limits(learner: Any, reward_range: Sequence[float]) -> dict[str, tuple[float, float]]:
     """The :func:`divergence_limits` of each of ``learner``'s ``return_estimates`` for rewards in ``reward_range``
-    (none for a learner without a discount)."""
-    gamma = getattr(learner.config, "gamma", None)
-    if gamma is None:
-        return {}
-    limits = divergence_limits(value_bounds(reward_range, gamma))
-    return {metric: limits for metric in learner.return_estimates}
+    (none where :func:`checked_bounds` finds nothing to check)."""
+    bounds = checked_bounds(learner.return_estimates, getattr(learner.config, "gamma", None), reward_range)
+    return {} if bounds is None else {metric: divergence_limits(bounds) for metric in learner.return_estimates}
 
 
 def outside(values: Any, limits: tuple[float, float]) -> Any:
