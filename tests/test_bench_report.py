@@ -259,6 +259,18 @@ def test_precision_verdict_follows_welchs_test() -> None:
     switched = [{**r, "compute_dtypes": [{"from_step": 0, "dtype": "bfloat16"}, {"from_step": 100, "dtype": "float32"}]}
                 if r["overrides"]["compute_dtype"] == "bfloat16" and r["seed"] == 0 else r for r in records]
     assert report.precision_comparisons(report.prepare(switched)) == []
+    # a side trained before a default changed is not tested against one trained after it
+    older = [{**r, "algo_config": {**r["algo_config"], "policy_distribution": "tanh-gaussian"}}
+             if r["overrides"]["compute_dtype"] == "float32" else r for r in records]
+    (apart,) = report.precision_comparisons(report.prepare(older))
+    assert not np.isfinite(apart["p"]) and apart["config_apart"] == {
+        "float32": ["policy_distribution tanh-gaussian (now gaussian)"], "bfloat16": []}
+    text = report.precision_section(report.prepare(older))
+    assert ("- hopper-3x1-medium-lite (omiga): not compared: the sides trained with different configs besides the "
+            "dtype (float32: policy_distribution tanh-gaussian (now gaussian); bfloat16: the config the cell trains now)") in text
+    assert "| -500.0 | - | - | - | 50 / 140 (2.80x) |" in text
+    both_older = [{**r, "algo_config": {**r["algo_config"], "policy_distribution": "tanh-gaussian"}} for r in records]
+    assert report.verdict(report.precision_comparisons(report.prepare(both_older))[0]).startswith("differ beyond seed noise")
 
 
 def test_foreign_or_broken_files_stop_with_one_line_naming_them(tmp_path: Path) -> None:

@@ -535,7 +535,11 @@ def omiga_against_data_and_bc(records: list[Record]) -> str | None:
 # ------------------------------------------------------------------------------------- mixed precision
 def precision_comparisons(records: list[Record]) -> list[dict[str, Any]]:
     """float32 against bfloat16 per dataset (and algorithm with its other overrides): the final returns of both
-    sides and Welch's t-test (unequal variances, Welch–Satterthwaite df, two-sided) of bfloat16 - float32."""
+    sides and Welch's t-test (unequal variances, Welch–Satterthwaite df, two-sided) of bfloat16 - float32.
+
+    The test needs both sides trained with the same config apart from the dtype. Both cells train the same config
+    now, so they did then exactly when their stale differences (:func:`stale_differences`) agree; where they
+    do not (one side retrained after a default changed), ``config_apart`` lists each side's and no test is made."""
     sides: dict[tuple[str, str], dict[str, list[Record]]] = defaultdict(dict)
     for (dataset, column), runs in group(records, "dataset", "column").items():
         dtype = runs[0]["overrides"].get("compute_dtype")
@@ -549,11 +553,14 @@ def precision_comparisons(records: list[Record]) -> list[dict[str, Any]]:
         if len(by_dtype) < 2:
             continue
         fp32, bf16 = finals(by_dtype["float32"]), finals(by_dtype["bfloat16"])
-        t, p, df = welch(bf16, fp32)
+        apart = {dtype: sorted({d for r in by_dtype[dtype] for d in stale_differences(r)}) for dtype in DTYPES}
+        config_apart = apart if apart["float32"] != apart["bfloat16"] else None
+        t, p, df = welch(bf16, fp32) if config_apart is None else (float("nan"),) * 3
         speed = {dtype: _median_speed(runs) for dtype, runs in by_dtype.items()}
         devices = {dtype: {str(r.get("device")) for r in runs} for dtype, runs in by_dtype.items()}
         comparisons.append({"dataset": dataset, "name": name, "float32": fp32, "bfloat16": bf16,
                             "difference": float(bf16.mean() - fp32.mean()), "t": t, "p": p, "df": df,
+                            "config_apart": config_apart,
                             "iterations_per_s": speed, "same_device": len(set().union(*devices.values())) == 1,
                             "drift": {d: late_drift(runs) for d, runs in by_dtype.items()}})
     return comparisons
@@ -607,6 +614,11 @@ def _speed_cell(comparison: dict[str, Any]) -> str:
 
 def verdict(comparison: dict[str, Any]) -> str:
     """Whether bfloat16 and float32 agree within seed noise (p >= :data:`SIGNIFICANCE`) or differ, in words."""
+    if comparison.get("config_apart"):
+        sides = "; ".join(f"{dtype}: {', '.join(found) or 'the config the cell trains now'}"
+                          for dtype, found in comparison["config_apart"].items())
+        return (f"not compared: the sides trained with different configs besides the dtype ({sides}); the next "
+                "`omiga bench` of the suite trains the stale side again")
     if not np.isfinite(comparison["p"]):
         return "no test possible (needs 2 seeds per side and some seed variance)"
     by = f"by {abs(comparison['difference']):.1f}"
@@ -624,7 +636,8 @@ def precision_section(records: list[Record]) -> str | None:
             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for c in comparisons:
         rows.append(_row([c["dataset"], c["name"], f"{len(c['float32'])} / {len(c['bfloat16'])}", _pm(c["float32"]),
-                          _pm(c["bfloat16"]), f"{c['difference']:+.1f}", f"{c['t']:+.2f}", f"{c['df']:.1f}", f"{c['p']:.3f}",
+                          _pm(c["bfloat16"]), f"{c['difference']:+.1f}",
+                          *(f"{c[key]:{spec}}" if np.isfinite(c[key]) else "-" for key, spec in (("t", "+.2f"), ("df", ".1f"), ("p", ".3f"))),
                           _speed_cell(c)]))
     verdicts = "\n".join(f"- {c['dataset']} ({c['name']}): {verdict(c)}; {settled_text(c)}" for c in comparisons)
     return ("Test: Welch's t-test on the final return per seed, bfloat16 against float32 (unequal variances, "
