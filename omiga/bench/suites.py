@@ -243,9 +243,11 @@ budgets, and the SMAX map with every quality."""
 ABLATION_ALGOS = ("omiga", "omiga-w/o-w", "omiga-local-w")
 DTYPE_OVERRIDES = ({"compute_dtype": "float32"}, {"compute_dtype": "bfloat16"})
 PRECISION_REDUCED = Protocol(steps=200_000, seeds=(0, 1, 2), eval_every=20_000, checkpoint_every=10_000)
-"""``precision``'s reduced protocol: long enough for OMIGA's returns on the full medium and medium-replay
-datasets to level off (hopper-3x1-medium reaches its data's return by 50k steps), short enough that the
-comparison decides the default compute dtype before the 1e6-step depth cells of ``table1-mujoco`` train."""
+"""``precision``'s reduced protocol: long enough for OMIGA's returns on the Hopper and Ant medium and
+medium-replay datasets to level off (hopper-3x1-medium reaches its data's return by 50k steps), short enough
+that the comparison decides the default compute dtype before the 1e6-step depth cells of ``table1-mujoco``
+train. On halfcheetah-6x1-medium OMIGA still rises after 200k steps (its 1e6-step depth cells end near the
+data's return), so there the report's levelled-off test, not this length, says which side had settled."""
 POLICY_OVERRIDES = ({"policy_distribution": "tanh-gaussian"}, {"policy_distribution": "gaussian"})
 ALPHAS = (0.5, 1.0, 2.0, 10.0, 50.0)
 """The alpha suite's grid: around the paper's two settings, 10 (its default) and 1 (on HalfCheetah-medium)."""
