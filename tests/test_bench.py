@@ -57,7 +57,7 @@ def _bench(suite: Path, runs: Path, records: Path, *extra: str) -> subprocess.Po
 
 def test_named_suites_build_every_protocol():
     suites = named_suites()
-    assert {"table1-mujoco", "table1-smac", "mixed-smac", "ablation-w", "alpha", "precision", "policy", "baselines", "smoke"} <= set(suites)
+    assert {"table1-mujoco", "table1-smac", "mixed-smac", "ablation-w", "alpha", "precision", "precision-depth", "policy", "baselines", "smoke"} <= set(suites)
     for suite in suites.values():
         for protocol in suite.groups:
             assert protocol in PROTOCOLS

@@ -248,6 +248,10 @@ medium-replay datasets to level off (hopper-3x1-medium reaches its data's return
 that the comparison decides the default compute dtype before the 1e6-step depth cells of ``table1-mujoco``
 train. On halfcheetah-6x1-medium OMIGA still rises after 200k steps (its 1e6-step depth cells end near the
 data's return), so there the report's levelled-off test, not this length, says which side had settled."""
+PRECISION_DEPTH = Protocol(steps=600_000, seeds=(0, 1, 2), eval_every=50_000, checkpoint_every=10_000)
+"""``precision-depth``'s reduced protocol: by 600k steps the three evaluations before the last three (350k-450k)
+already sit on the plateau of the 1e6-step ``table1-mujoco`` OMIGA curve on halfcheetah-6x1-medium, so the
+report's levelled-off test can pass where ``precision``'s 200k steps cannot."""
 POLICY_OVERRIDES = ({"policy_distribution": "tanh-gaussian"}, {"policy_distribution": "gaussian"})
 ALPHAS = (0.5, 1.0, 2.0, 10.0, 50.0)
 """The alpha suite's grid: around the paper's two settings, 10 (its default) and 1 (on HalfCheetah-medium)."""
@@ -291,6 +295,13 @@ def named_suites() -> dict[str, Suite]:
             "200k steps instead of 1e6, 3 seeds instead of 5, evaluated every 20k (one core trains the 6 float32 "
             "cells in about 9 hours, the bfloat16 ones in about 4; at 1e6 steps the float32 half alone would take "
             "about 45)"),
+        Suite("precision-depth", "float32 vs bfloat16 matmuls, OMIGA on halfcheetah-6x1-medium until its returns "
+                                 "level off", {
+            "full": (Group(("omiga",), ("halfcheetah-6x1-medium",), FULL, overrides=DTYPE_OVERRIDES),),
+            "reduced": (Group(("omiga",), ("halfcheetah-6x1-medium",), PRECISION_DEPTH, overrides=DTYPE_OVERRIDES),)},
+            "the one dataset where precision's 200k steps do not settle OMIGA; 600k steps instead of 1e6, 3 seeds "
+            "instead of 5, evaluated every 50k (about 5 core-hours for float32 and 2 for bfloat16 on an "
+            "AVX512-BF16 EPYC core)"),
         Suite("policy", "tanh-Gaussian vs Gaussian policies (policy_distribution): BC and OMIGA on the medium datasets", {
             "full": (Group(("bc", "omiga"), _datasets(MUJOCO_TASKS, ("medium",), lite=False), FULL,
                            overrides=POLICY_OVERRIDES),),
