@@ -300,8 +300,8 @@ def named_suites() -> dict[str, Suite]:
             "full": (Group(("omiga",), ("halfcheetah-6x1-medium",), FULL, overrides=DTYPE_OVERRIDES),),
             "reduced": (Group(("omiga",), ("halfcheetah-6x1-medium",), PRECISION_DEPTH, overrides=DTYPE_OVERRIDES),)},
             "the one dataset where precision's 200k steps do not settle OMIGA; 600k steps instead of 1e6, 3 seeds "
-            "instead of 5, evaluated every 50k (about 5 core-hours for float32 and 2 for bfloat16 on an "
-            "AVX512-BF16 EPYC core)"),
+            "instead of 5, evaluated every 50k (about 6 core-hours for float32 and 4 for bfloat16 on an "
+            "AVX512-BF16 EPYC core, 27-33 and 40-57 it/s with the other core training the other cell)"),
         Suite("policy", "tanh-Gaussian vs Gaussian policies (policy_distribution): BC and OMIGA on the medium datasets", {
             "full": (Group(("bc", "omiga"), _datasets(MUJOCO_TASKS, ("medium",), lite=False), FULL,
                            overrides=POLICY_OVERRIDES),),
