@@ -6,12 +6,13 @@ import sys
 import types
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from omiga.algos import LearnerSpec, make_learner
 from omiga.envs import make_vec_env
-from omiga.envs.smax import MAPS, REWARD_SCALE, SmaxVecEnv, make_smax, smax_spec
+from omiga.envs.smax import MAPS, SmaxVecEnv, make_smax, smac_reward, smax_spec
 from omiga.errors import OmigaInputError
 from omiga.train.evaluate import Evaluator
 from omiga.train.loop import init_states, seed_keys
@@ -24,13 +25,15 @@ def random_available(rng: np.random.Generator, avail: np.ndarray) -> np.ndarray:
 
 
 def test_adapter_reproduces_jaxmarl_step_by_step():
-    """Same seeds and actions -> JaxMARL's observations, world state, masks, rewards x 10 and episode ends,
-    through several auto-resets (a short episode limit forces truncations; battles end by wipe-outs too)."""
+    """Same seeds and actions -> JaxMARL's observations, world state, masks and episode ends, and SMAC's reward
+    computed from JaxMARL's unit health, through several auto-resets (a short episode limit forces truncations;
+    battles end by wipe-outs too)."""
     limit, seeds = 12, [3, 4]
     ours = SmaxVecEnv("5m_vs_6m", num_envs=2, episode_limit=limit)
     ref = make_smax("5m_vs_6m", episode_limit=limit)
     agents = ref.agents
     step_fn, reset_fn, avail_fn = jax.jit(ref.step), jax.jit(ref.reset), jax.jit(ref.get_avail_actions)
+    step_env_fn = jax.jit(ref.step_env)   # JaxMARL's step before its auto-reset: the health after the step
     keys, ref_states = [], []
     for seed in seeds:  # the key flow SmaxVecEnv documents: PRNGKey(seed) -> (key, reset key) -> (key, step key) ...
         key, reset_key = jax.random.split(jax.random.PRNGKey(seed))
@@ -40,6 +43,10 @@ def test_adapter_reproduces_jaxmarl_step_by_step():
     obs, state, avail = ours.reset(seeds)
     rng = np.random.default_rng(0)
     ends = {"terminal": 0, "truncated": 0}
+    allies = ref.num_allies
+    enemy_full = np.asarray(ref.unit_type_health)[np.asarray(ref_states[0][1].state.unit_types)][allies:]
+    max_reward = 10 * len(enemy_full) + 200 + enemy_full.sum()   # SMAC's max_reward (SMAX has no shields)
+    paid = 0.0
     for t in range(40):
         for e in range(2):
             ref_obs, ref_state = ref_states[e]
@@ -51,17 +58,40 @@ def test_adapter_reproduces_jaxmarl_step_by_step():
         result = ours.step(actions)
         for e in range(2):
             keys[e], step_key = jax.random.split(keys[e])
-            ref_obs, ref_state, rewards, dones, _ = step_fn(step_key, ref_states[e][1], {a: actions[e, i] for i, a in enumerate(agents)})
+            action_dict = {a: actions[e, i] for i, a in enumerate(agents)}
+            health = np.asarray(step_env_fn(jax.random.split(step_key)[0], ref_states[e][1], action_dict)[1].state.unit_health)
+            before = np.asarray(ref_states[e][1].state.unit_health)[allies:]
+            after = health[allies:]
+            ref_obs, ref_state, _, dones, _ = step_fn(step_key, ref_states[e][1], action_dict)
             ref_states[e] = (ref_obs, ref_state)
-            assert result.reward[e] == pytest.approx(float(rewards[agents[0]]) * REWARD_SCALE, abs=1e-5)
             assert bool(result.terminal[e] | result.truncated[e]) == bool(dones["__all__"])
             assert not (result.terminal[e] and result.truncated[e])
-            if result.info["won"][e]:
-                assert result.terminal[e] and result.reward[e] >= REWARD_SCALE  # the won-battle bonus, scaled
+            won = bool((health[:allies] > 0).any() and not (after > 0).any())
+            assert bool(result.info["won"][e]) == won
+            kills = np.sum((before > 0) & (after <= 0))
+            smac = (np.sum(before - after) + 10 * kills + 200 * won) * 20 / max_reward
+            assert result.reward[e] == pytest.approx(smac, abs=1e-4)
+            paid += smac
             ends["terminal"] += int(result.terminal[e])
             ends["truncated"] += int(result.truncated[e])
         obs, state, avail = result.obs, result.state, result.avail
     assert ends["truncated"] > 0, "the short limit must have truncated some episodes"
+    assert paid > 0, "some damage must have been dealt"
+
+
+@pytest.mark.parametrize("name, max_reward", [("6h_vs_8z", 10 * 8 + 200 + 8 * 150.0), ("5m_vs_6m", 10 * 6 + 200 + 6 * 45.0)])
+def test_smac_reward_of_a_won_battle_is_20_with_smacs_win_share(name, max_reward):
+    """Killing every enemy over several steps, then winning, pays 20 in all; the win's own share is SMAC's
+    200 x 20 / max_reward (2.7 on 6h_vs_8z: SMAX's own reward would give it 10 of 20)."""
+    task = SmaxVecEnv(name).task
+    assert task.max_reward == pytest.approx(max_reward)
+    full = np.asarray(task.map.enemy_max_health, np.float32)
+    health = [full, full * 0.5, full * 0.2, np.zeros_like(full)]
+    steps = [float(smac_reward(jnp.asarray(a), jnp.asarray(b), jnp.asarray(i == 2), task.max_reward))
+             for i, (a, b) in enumerate(zip(health, health[1:]))]
+    assert sum(steps) == pytest.approx(20.0, abs=1e-4)
+    no_win = float(smac_reward(jnp.asarray(health[2]), jnp.asarray(health[3]), jnp.asarray(False), task.max_reward))
+    assert steps[-1] - no_win == pytest.approx(200 * 20 / max_reward, abs=1e-5)
 
 
 def test_final_rows_inactive_copies_and_limits():

@@ -10,10 +10,11 @@ SMAX (``jaxmarl``) re-implements SMAC's unit combat in JAX; the enemy team is SM
 
 What the adapter adds to SMAX, and why:
 
-* **Reward scale.** SMAX's team reward per step is the enemy team's health lost (normalised, summing to
-  1 over a battle in which every enemy dies) plus a bonus of 1 when the battle is won, so a won episode
-  returns 2. SMAC scales its reward so that the maximum is 20; the adapter multiplies by
-  :data:`REWARD_SCALE` = 10 so returns live on SMAC's 20-point scale (the dataset quality bins use it).
+* **SMAC's reward.** SMAX pays the enemy team's mean fraction of health lost plus 1 for a win (a won
+  episode returns 2, half of it for winning). The adapter pays SMAC's reward instead (:func:`smac_reward`):
+  the enemy health dealt + 10 per kill + 200 for a win, times 20 / max_reward, where max_reward = 10 x
+  enemies + 200 + the enemies' total health. A won episode returns 20 either way, but the share of winning
+  is SMAC's (2.7 of the 20 on 6h_vs_8z), so returns, and the dataset quality bins on them, are SMAC's.
 * **Episode limits.** SMAC's own limits (``MAPS[...].episode_limit``: 70 for 5m_vs_6m, 150 for 6h_vs_8z,
   400 for corridor and 2c_vs_64zg) replace SMAX's default of 100 steps; an episode has at most that many
   steps (SMAX's ``max_steps`` is one less: it checks its counter before incrementing it). An episode that
@@ -46,8 +47,31 @@ import numpy as np
 from omiga.envs.base import EnvSpec, StepResult
 from omiga.errors import OmigaInputError
 
-REWARD_SCALE = 10.0
-"""SMAX's won episode returns 2 (health dealt 1 + won bonus 1); SMAC's scale puts it at 20."""
+# SMAC's reward settings (StarCraft2Env's defaults, smac/env/starcraft2/starcraft2.py: reward_death_value,
+# reward_win, reward_defeat = 0, reward_scale_rate, reward_only_positive = True).
+SMAC_DEATH_VALUE = 10.0
+SMAC_WIN_VALUE = 200.0
+SMAC_SCALE_RATE = 20.0
+"""A won episode returns this much: SMAC divides its reward by max_reward / reward_scale_rate."""
+
+
+def smac_max_reward(enemy_max_health: Sequence[float]) -> float:
+    """SMAC's ``max_reward``: 10 per enemy + 200 for the win + every enemy's full health and shields (SMAX
+    has no shields: a unit's health is the sum of SC2's hit points and shields)."""
+    return SMAC_DEATH_VALUE * len(enemy_max_health) + SMAC_WIN_VALUE + float(sum(enemy_max_health))
+
+
+def smac_reward(health_before: jax.Array, health_after: jax.Array, won: jax.Array, max_reward: float) -> jax.Array:
+    """One step's reward as SMAC's ``reward_battle`` + ``step`` compute it with their default settings:
+    ``(|damage dealt + 10 x kills| + 200 x won) x 20 / max_reward``.
+
+    ``health_before`` / ``health_after``: the enemies' health [M] before and after the step. A kill is an
+    enemy whose health went from positive to zero; its damage is the health it had left, as in SMAC.
+    """
+    damage = jnp.sum(health_before - health_after)
+    kills = jnp.sum((health_before > 0) & (health_after <= 0))
+    battle = jnp.abs(damage + SMAC_DEATH_VALUE * kills)   # reward_only_positive: SMAC takes the absolute value
+    return ((battle + SMAC_WIN_VALUE * won) * (SMAC_SCALE_RATE / max_reward)).astype(jnp.float32)
 
 # SMAX's six unit types (its constructor defaults, kept in this order) plus the colossus-like unit of the
 # 2c_vs_64zg stand-in. The last row's numbers are SC2's colossus: 200 hit points + 150 shields, range 7,
@@ -77,6 +101,11 @@ class SmaxMap:
     smac_map: str
     standin: bool = False
     """True where SMAX cannot rebuild the SMAC map and this is a stand-in (see docs/smax.md)."""
+
+    @property
+    def enemy_max_health(self) -> tuple[float, ...]:
+        """Each enemy's full health (SMAX's unit health: SC2's hit points plus shields)."""
+        return tuple(_UNIT_TYPES[unit][6] for unit, count in self.enemies for _ in range(count))
 
     @property
     def unit_type_names(self) -> tuple[str, ...]:
@@ -158,7 +187,7 @@ class TaskView(NamedTuple):
 class TaskStep(NamedTuple):
     env_state: Any      # the next episode's state where this one ended
     view: TaskView      # likewise
-    reward: jax.Array   # [] float32, on SMAC's 20-point scale
+    reward: jax.Array   # [] float32, SMAC's reward (a won episode returns 20)
     terminal: jax.Array  # [] bool: a team was wiped out
     truncated: jax.Array  # [] bool: the episode limit was reached with both teams alive
     won: jax.Array      # [] bool
@@ -174,6 +203,7 @@ class SmaxTask:
         self.num_agents = self.env.num_allies
         self.num_actions = int(self.env.num_ally_actions)
         self.episode_limit = int(self.env.max_steps) + 1  # see make_smax
+        self.max_reward = smac_max_reward(self.map.enemy_max_health)
 
     @cached_property
     def spec(self) -> EnvSpec:
@@ -203,18 +233,20 @@ class SmaxTask:
         """
         key, key_reset = jax.random.split(key)
         action_dict = {a: actions[i] for i, a in enumerate(self.env.agents)}
-        obs, after, rewards, dones, _ = self.env.step_env(key, env_state, action_dict)
+        obs, after, _, dones, _ = self.env.step_env(key, env_state, action_dict)
         final_view = self._view(obs, after)
         alive = after.state.unit_alive
         allies_alive = alive[: self.num_agents].any()
         enemies_alive = alive[self.num_agents:].any()
         done = dones["__all__"]
         truncated = done & allies_alive & enemies_alive
+        won = done & allies_alive & ~enemies_alive
+        reward = smac_reward(env_state.state.unit_health[self.num_agents:], after.state.unit_health[self.num_agents:],
+                             won, self.max_reward)
         reset_state, reset_view = self.reset(key_reset)
         pick = lambda new, old: jax.tree.map(lambda x, y: jax.lax.select(done, x, y), new, old)
         return TaskStep(env_state=pick(reset_state, after), view=pick(reset_view, final_view),
-                        reward=(rewards[self.env.agents[0]] * REWARD_SCALE).astype(jnp.float32),
-                        terminal=done & ~truncated, truncated=truncated, won=done & allies_alive & ~enemies_alive,
+                        reward=reward, terminal=done & ~truncated, truncated=truncated, won=won,
                         final_view=final_view)
 
 
