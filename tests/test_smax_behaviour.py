@@ -1,5 +1,6 @@
 """The jitted SMAX MAPPO trainer: a short run through the CLI, exact resume after an interruption, policy files;
-the recurrent (GRU) actor, its sequence minibatches and rollouts, and value normalisation."""
+the recurrent (GRU) actor, its sequence minibatches and rollouts, value normalisation, and JaxMARL's settings
+(presets, orthogonal init, the observation critic, the clipped value loss)."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ import numpy as np
 import pytest
 
 from omiga.behaviour import smax_mappo
-from omiga.behaviour.common import RunLogger, gae_advantages, load_msgpack, resumed_config
+from omiga.behaviour.common import RunLogger, clipped_value_error, gae_advantages, load_msgpack, resumed_config
 from omiga.behaviour.smax_mappo import (SmaxActorCritic, SmaxPPOConfig, env_minibatches, load_smax_policy, sequence_minibatch,
                                         train, value_denormalise, value_norm_init, value_norm_update, value_normalise)
 from omiga.cli.main import main
@@ -28,6 +29,7 @@ SMALL = SmaxPPOConfig(num_envs=4, rollout_len=16, epochs=2, minibatches=2, check
 TASK = "smax-5m_vs_6m"
 PER_UPDATE = SMALL.num_envs * SMALL.rollout_len
 SMALL_GRU = dataclasses.replace(SMALL, actor="gru", gru_hidden=8, actor_hidden=(16,), critic_hidden=(16,), value_norm=True)
+SMALL_JAXMARL = dataclasses.replace(SMALL, critic_input="observation", orthogonal_init=True, value_clip=True)
 GRU_FLAGS = ["--actor", "gru", "--gru-hidden", "8", "--actor-hidden", "16", "--critic-hidden", "16", "--value-norm", "true"]
 
 
@@ -69,7 +71,7 @@ def test_cli_trains_logs_win_rate_and_saves_policies(tmp_path, capsys):
         train("smax-corridor", tmp_path / "y", 10, SMALL)
 
 
-@pytest.mark.parametrize("config", [SMALL, SMALL_GRU], ids=["mlp", "gru-value-norm"])
+@pytest.mark.parametrize("config", [SMALL, SMALL_GRU, SMALL_JAXMARL], ids=["mlp", "gru-value-norm", "ippo-critic-clipped"])
 def test_resume_after_an_interruption_is_exact(tmp_path, monkeypatch, config):
     SMALL = config
     steps = 4 * PER_UPDATE
@@ -248,3 +250,78 @@ def test_committed_mlp_policy_files_load_as_feed_forward_actors():
     same, logits = policy.step(hidden, obs)
     assert same is hidden
     np.testing.assert_array_equal(np.asarray(logits), np.asarray(policy.logits(obs)))
+
+
+# --------------------------------------------------------------------------- JaxMARL's settings
+def test_presets_are_jaxmarls_settings_and_flags_override_them(tmp_path, capsys):
+    ippo, mappo = smax_mappo.preset_config("jaxmarl-ippo"), smax_mappo.preset_config("jaxmarl-mappo")
+    for cfg in (ippo, mappo):   # baselines/{IPPO,MAPPO}/config/*_rnn_smax.yaml
+        assert (cfg.num_envs, cfg.rollout_len, cfg.epochs, cfg.minibatches) == (128, 128, 4, 4)
+        assert (cfg.actor, cfg.gru_hidden, cfg.max_grad_norm, cfg.lr_final_frac) == ("gru", 128, 0.25, 0.0)
+        assert cfg.orthogonal_init and cfg.value_clip and not cfg.value_norm
+    assert (ippo.lr, ippo.clip, ippo.entropy_coef, ippo.critic_input) == (4e-3, 0.05, 0.01, "observation")
+    assert (mappo.lr, mappo.clip, mappo.entropy_coef, mappo.critic_input) == (2e-3, 0.2, 0.0, "state")
+    assert smax_mappo.preset_config(None) == SmaxPPOConfig()
+    with pytest.raises(OmigaInputError, match="--preset: unknown preset 'ippo'"):
+        smax_mappo.preset_config("ippo")
+    capsys.readouterr()
+    assert main(["behaviour", "train", "--task", "Hopper-3x1", "--preset", "jaxmarl-ippo", "--steps", "10",
+                 "--out", str(tmp_path / "h")]) == 2
+    assert capsys.readouterr().err.strip().startswith("omiga: error: --preset: presets are for smax-<map> tasks")
+    assert main(["behaviour", "train", "--task", TASK, "--preset", "jaxmarl-ippo", "--steps", "10", "--resume",
+                 "--out", str(tmp_path / "r")]) == 2
+    assert capsys.readouterr().err.strip().startswith("omiga: error: --preset: a resumed run keeps its stored config")
+    assert not (tmp_path / "h").exists() and not (tmp_path / "r").exists()
+    # a flag wins over the preset (the config is checked before anything runs: a bad one is refused)
+    assert main(["behaviour", "train", "--task", TASK, "--preset", "jaxmarl-ippo", "--minibatches", "3", "--steps", "10",
+                 "--out", str(tmp_path / "m")]) == 2
+    assert "--minibatches: must divide num_envs x rollout_len = 16384, got 3" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("gru_hidden", [None, 8])
+def test_orthogonal_init_has_jaxmarls_gains_and_zero_biases(gru_hidden):
+    net = SmaxActorCritic(5, 12, (32, 16), (32, 32), gru_hidden=gru_hidden, orthogonal_init=True)
+    params = net.init(jax.random.PRNGKey(0), 30, 40)
+    actor = params["actor"]["params"]
+    if gru_hidden:
+        layers = {("encoder", name): actor["encoder"][name] for name in actor["encoder"]} | {("head",): actor["head"]}
+    else:
+        layers = {(name,): actor[name] for name in actor}
+    critic = {("critic", name): layer for name, layer in params["critic"]["params"].items()}
+    head, value_head = (("head",) if gru_hidden else ("Dense_2",)), ("critic", "Dense_2")
+    for path, layer in {**layers, **critic}.items():
+        kernel = np.asarray(layer["kernel"], np.float64)
+        gain = 0.01 if path == head else 1.0 if path == value_head else np.sqrt(2)
+        small = min(kernel.shape)   # the shorter side's vectors are orthonormal, times the gain
+        gram = kernel.T @ kernel if kernel.shape[0] >= kernel.shape[1] else kernel @ kernel.T
+        np.testing.assert_allclose(gram, gain ** 2 * np.eye(small), atol=1e-5 * max(1.0, gain ** 2))
+        np.testing.assert_array_equal(np.asarray(layer["bias"]), 0.0)
+    default = SmaxActorCritic(5, 12, (32, 16), (32, 32), gru_hidden=gru_hidden).init(jax.random.PRNGKey(0), 30, 40)
+    if gru_hidden:   # the GRU cell keeps flax's initialisation
+        for x, y in zip(jax.tree.leaves(actor["gru"]), jax.tree.leaves(default["actor"]["params"]["gru"])):
+            np.testing.assert_array_equal(x, y)
+
+
+def test_observation_critic_sees_each_agents_view_and_not_the_state():
+    net = SmaxActorCritic(3, 6, (8,), (16,), critic_input="observation")
+    params = net.init(jax.random.PRNGKey(1), 7, 11)
+    obs = jax.random.normal(jax.random.PRNGKey(2), (4, 3, 7))
+    states = jax.random.normal(jax.random.PRNGKey(3), (2, 4, 11))
+    v = np.asarray(net.value(params["critic"], states[0], obs))
+    np.testing.assert_array_equal(v, np.asarray(net.value(params["critic"], states[1], obs)))
+    changed = obs.at[:, 1].add(1.0)   # only agent 1's view changes: only its value moves
+    w = np.asarray(net.value(params["critic"], states[0], changed))
+    np.testing.assert_array_equal(w[:, [0, 2]], v[:, [0, 2]])
+    assert np.all(w[:, 1] != v[:, 1])
+    state_critic = SmaxActorCritic(3, 6, (8,), (16,))
+    sp = state_critic.init(jax.random.PRNGKey(1), 7, 11)
+    assert not np.array_equal(np.asarray(state_critic.value(sp["critic"], states[0], obs)),
+                              np.asarray(state_critic.value(sp["critic"], states[1], obs)))
+
+
+def test_clipped_value_error_takes_the_larger_error_of_the_clipped_move():
+    old, target = jnp.array([0.0, 0.0, 0.0]), jnp.array([1.0, 1.0, -1.0])
+    new = jnp.array([0.5, 0.1, 0.5])   # clip 0.2: moves of 0.5 count as 0.2, a move of 0.1 is inside the range
+    got = np.asarray(clipped_value_error(new, old, target, 0.2))
+    # 1: max(0.25, 0.64) = 0.64; 2: max(0.81, 0.81); 3 moves away from its target: max(2.25, 1.44) = 2.25
+    np.testing.assert_allclose(got, [0.64, 0.81, 2.25], rtol=1e-6)

@@ -184,6 +184,15 @@ def clipped_surrogate(ratio, advantage, clip: float):
     return jnp.minimum(ratio * advantage, jnp.clip(ratio, 1 - clip, 1 + clip) * advantage)
 
 
+def clipped_value_error(prediction, old_prediction, target, clip: float):
+    """PPO's clipped value loss (per element, to be minimised): the larger of (V - R)^2 and
+    (V_old + clip(V - V_old, -eps, eps) - R)^2, so one update cannot move the value far from the rollout's."""
+    import jax.numpy as jnp
+
+    clipped = old_prediction + jnp.clip(prediction - old_prediction, -clip, clip)
+    return jnp.maximum((prediction - target) ** 2, (clipped - target) ** 2)
+
+
 # ----------------------------------------------------------------------------- serialisation
 def to_numpy_tree(tree):
     import jax
@@ -214,7 +223,7 @@ def load_msgpack(path: str | os.PathLike) -> dict[str, Any]:
 #: Config fields a resumed run cannot change: they fix the shapes of the saved networks and buffers (and, for
 #: SMAX MAPPO's ``actor`` / ``gru_hidden`` / ``value_norm``, what the saved training state holds).
 FIXED_ON_RESUME = ("seed", "sequential", "num_envs", "buffer_size", "actor_hidden", "critic_hidden", "activation",
-                   "actor", "gru_hidden", "value_norm")
+                   "actor", "gru_hidden", "value_norm", "critic_input", "orthogonal_init")
 
 
 def config_from_json(cls, text: str):

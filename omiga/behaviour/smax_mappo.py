@@ -59,8 +59,8 @@ from typing import Any, Literal
 
 import numpy as np
 
-from omiga.behaviour.common import (PPOSchedule, RunLogger, SaveSchedule, clipped_surrogate, gae_advantages, load_msgpack, open_run,
-                                    policy_path, save_msgpack)
+from omiga.behaviour.common import (PPOSchedule, RunLogger, SaveSchedule, clipped_surrogate, clipped_value_error, gae_advantages,
+                                    load_msgpack, open_run, policy_path, save_msgpack)
 from omiga.config import NonNegativeFloat, PositiveFloat, PositiveInt, UnitInterval, Widths, config_class
 from omiga.errors import OmigaInputError
 
@@ -92,8 +92,19 @@ class SmaxPPOConfig(PPOSchedule):
     ValueNorm): the critic predicts normalised values, denormalised for GAE."""
     critic_hidden: Widths = (256, 256)
     """Critic MLP widths (ReLU)."""
+    critic_input: Literal["state", "observation"] = "state"
+    """What the critic sees, with the agent id: 'state' (the global state, V(s, i): MAPPO) or 'observation'
+    (the agent's own view, V(o_i, i): IPPO's decentralised critic)."""
+    orthogonal_init: bool = False
+    """Initialise the MLP layers orthogonally with zero biases, as JaxMARL's PPO baselines do: gain sqrt(2) on
+    hidden layers, 0.01 on the policy head (a near-uniform first policy), 1 on the value head. False keeps
+    PyTorch's default initialisation (the MAPPO paper's code)."""
+    value_clip: bool = False
+    """Clip the critic's loss as PPO implementations do: the larger of the squared errors of the new value and
+    of the old value moved by at most ``clip`` towards it (JaxMARL's baselines, MAPPO's use_clipped_value_loss)."""
     reward_scale: PositiveFloat = 0.1
-    """Factor on the adapter's rewards for learning (0.1: SMAX's own 0..2 scale per episode)."""
+    """Factor on the adapter's rewards for learning (0.1: a won episode's SMAC return of 20 becomes 2, the
+    scale of SMAX's own reward that JaxMARL's baselines learn on)."""
     checkpoint_every: PositiveInt = 500_000
     """Environment steps between full checkpoints."""
     policy_every: PositiveInt = 250_000
@@ -106,6 +117,32 @@ class SmaxPPOConfig(PPOSchedule):
         if self.actor == "gru" and self.num_envs % self.minibatches:
             raise OmigaInputError("--minibatches", f"must divide num_envs = {self.num_envs} with actor gru (a minibatch "
                                                    f"is whole rollouts of some environments), got {self.minibatches}")
+
+
+# JaxMARL's SMAX baselines (baselines/IPPO/config/ippo_rnn_smax.yaml, baselines/MAPPO/config/
+# mappo_homogenous_rnn_smax.yaml): GRU actors of 128 after a 128-wide layer, 128 copies x 128 steps, 4 epochs
+# of 4 minibatches, the learning rate annealed to 0, gradient-norm clip 0.25, orthogonal init, clipped value
+# loss. Two differences remain (docs/smax.md): their actor has a 128-wide layer after the GRU, and their
+# critic is recurrent too (IPPO's shares the actor's trunk); omiga's critic is a feed-forward MLP of two
+# 128-wide layers. The entropy coefficients are the configs' own: 0.01 for IPPO, 0 for MAPPO.
+_JAXMARL_COMMON: dict[str, Any] = dict(num_envs=128, rollout_len=128, epochs=4, minibatches=4, lr_final_frac=0.0,
+                                       gamma=0.99, gae_lambda=0.95, max_grad_norm=0.25, actor="gru", gru_hidden=128,
+                                       actor_hidden=(128,), critic_hidden=(128, 128), orthogonal_init=True,
+                                       value_clip=True, value_norm=False)
+PRESETS: dict[str, dict[str, Any]] = {
+    "jaxmarl-ippo": {**_JAXMARL_COMMON, "lr": 4e-3, "clip": 0.05, "entropy_coef": 0.01, "critic_input": "observation"},
+    "jaxmarl-mappo": {**_JAXMARL_COMMON, "lr": 2e-3, "clip": 0.2, "entropy_coef": 0.0, "critic_input": "state"},
+}
+"""Named settings of :class:`SmaxPPOConfig` (``omiga behaviour train --preset NAME``; flags override them)."""
+
+
+def preset_config(name: str | None) -> SmaxPPOConfig:
+    """The config of a preset (None: the defaults, the MAPPO paper's SMAC settings)."""
+    if name is None:
+        return SmaxPPOConfig()
+    if name not in PRESETS:
+        raise OmigaInputError("--preset", f"unknown preset '{name}' (known: {', '.join(PRESETS)})")
+    return SmaxPPOConfig(**PRESETS[name])
 
 
 def smax_map_of(task: str) -> str:
@@ -147,11 +184,12 @@ class SmaxActorCritic:
     with their jitted helpers."""
 
     def __init__(self, num_agents: int, num_actions: int, actor_hidden: tuple[int, ...], critic_hidden: tuple[int, ...],
-                 gru_hidden: int | None = None):
+                 gru_hidden: int | None = None, critic_input: str = "state", orthogonal_init: bool = False):
         from omiga.nets.layers import MLP
 
         self.num_agents, self.num_actions = num_agents, num_actions
         self.gru_hidden = gru_hidden
+        self.critic_input, self.orthogonal_init = critic_input, orthogonal_init
         self.recurrent = gru_hidden is not None
         if self.recurrent:
             self.actor = _gru_actor_class()(tuple(actor_hidden), int(gru_hidden), num_actions)
@@ -192,10 +230,12 @@ class SmaxActorCritic:
 
         return jax.lax.scan(step, hidden0, (obs, resets))[1]
 
-    def value(self, critic_params, state):
-        """state [..., S] -> V(s, i) [..., N]."""
+    def value(self, critic_params, state, obs):
+        """state [..., S], obs [..., N, O] -> V(s, i) or V(o_i, i) (``critic_input``) [..., N]."""
         import jax.numpy as jnp
 
+        if self.critic_input == "observation":
+            return self.critic.apply(critic_params, self._with_id(obs))[..., 0]
         per_agent = jnp.broadcast_to(state[..., None, :], (*state.shape[:-1], self.num_agents, state.shape[-1]))
         return self.critic.apply(critic_params, self._with_id(per_agent))[..., 0]
 
@@ -203,10 +243,42 @@ class SmaxActorCritic:
         import jax
         import jax.numpy as jnp
 
-        ka, kc = jax.random.split(key)
+        ka, kc, ko = jax.random.split(key, 3)
         obs = jnp.zeros((1, obs_dim + self.num_agents))
         actor = (self.actor.init(ka, jnp.zeros((1, self.gru_hidden)), obs) if self.recurrent else self.actor.init(ka, obs))
-        return {"actor": actor, "critic": self.critic.init(kc, jnp.zeros((1, state_dim + self.num_agents)))}
+        critic_in = obs_dim if self.critic_input == "observation" else state_dim
+        params = {"actor": actor, "critic": self.critic.init(kc, jnp.zeros((1, critic_in + self.num_agents)))}
+        return orthogonal_dense_init(ko, params) if self.orthogonal_init else params
+
+
+#: Gains of :func:`orthogonal_dense_init` (JaxMARL's PPO baselines, after CleanRL / PureJaxRL).
+HIDDEN_GAIN, POLICY_HEAD_GAIN, VALUE_HEAD_GAIN = 2 ** 0.5, 0.01, 1.0
+
+
+def orthogonal_dense_init(key, params):
+    """Re-initialise every dense layer of the actor and critic: orthogonal kernels, zero biases; gain
+    ``POLICY_HEAD_GAIN`` on the actor's output layer, ``VALUE_HEAD_GAIN`` on the critic's, ``HIDDEN_GAIN``
+    elsewhere. The GRU cell keeps flax's own initialisation (JaxMARL's baselines do too)."""
+    import flax
+    import jax
+    import jax.numpy as jnp
+
+    flat = flax.traverse_util.flatten_dict(flax.core.unfreeze(params))
+    kernels = sorted(path for path in flat if path[-1] == "kernel" and "gru" not in path)
+
+    def gain(path) -> float:
+        part, layer = path[0], path[-2]
+        siblings = [p[-2] for p in kernels if p[:-2] == path[:-2]]
+        is_output = layer == "head" or (layer.startswith("Dense_") and "encoder" not in path
+                                        and layer == max(siblings, key=lambda n: int(n.split("_")[1])))
+        if not is_output:
+            return HIDDEN_GAIN
+        return POLICY_HEAD_GAIN if part == "actor" else VALUE_HEAD_GAIN
+
+    for path, k in zip(kernels, jax.random.split(key, len(kernels))):
+        flat[path] = jax.nn.initializers.orthogonal(gain(path))(k, flat[path].shape, flat[path].dtype)
+        flat[path[:-1] + ("bias",)] = jnp.zeros_like(flat[path[:-1] + ("bias",)])
+    return flax.traverse_util.unflatten_dict(flat)
 
 
 # ------------------------------------------------------------------------------ value normalisation
@@ -300,21 +372,28 @@ def make_update(task, net: SmaxActorCritic, cfg: SmaxPPOConfig, total_updates: i
             logits = net.logits(params["actor"], view.obs)
         actions = categorical_sample(k_act, logits, view.avail)
         log_prob = categorical_log_prob(logits, view.avail, actions)
-        value = net.value(params["critic"], view.state)
+        prediction = net.value(params["critic"], view.state, view.obs)
         out = step_all(jax.random.split(k_env, E), env_state, actions)
         done = out.terminal | out.truncated
         # A time-limit end is not a terminal: bootstrap gamma V(s_T) into the last reward.
-        final_value = net.value(params["critic"], out.final_view.state)
-        if norm:  # the critic predicts normalised values: GAE and the bootstrap use them denormalised
-            value, final_value = value_denormalise(stats, value), value_denormalise(stats, final_value)
+        final_prediction = net.value(params["critic"], out.final_view.state, out.final_view.obs)
+        # with value_norm the critic predicts normalised values: GAE and the bootstrap use them denormalised
+        value, final_value = ((value_denormalise(stats, prediction), value_denormalise(stats, final_prediction)) if norm
+                              else (prediction, final_prediction))
         reward = cfg.reward_scale * out.reward[:, None] + cfg.gamma * final_value * out.truncated[:, None]
         ep_return = ep_return + out.reward
         finished = (jnp.sum(jnp.where(done, ep_return, 0.0)), jnp.sum(done), jnp.sum(out.won))
         transition = {"obs": view.obs, "state": view.state, "avail": view.avail, "actions": actions,
-                      "log_prob": log_prob, "value": value, "reward": reward, "done": done}
+                      "log_prob": log_prob, "value": value, "prediction": prediction, "reward": reward, "done": done}
         if recurrent:  # a new episode starts from a zero hidden state
             hidden = jnp.where(done[:, None, None], 0.0, hidden)
         return (params, out.env_state, out.view, jnp.where(done, 0.0, ep_return), hidden, stats, key), (transition, finished)
+
+    def value_loss(prediction, old_prediction, target):
+        """The critic's squared error (on the normalised scale where value_norm is on), clipped with value_clip."""
+        if cfg.value_clip:
+            return clipped_value_error(prediction, old_prediction, target, cfg.clip)
+        return (prediction - target) ** 2
 
     def loss_fn(params, mb):
         """PPO's clipped surrogate with the entropy bonus, plus the critic's squared error, on a minibatch of
@@ -328,7 +407,8 @@ def make_update(task, net: SmaxActorCritic, cfg: SmaxPPOConfig, total_updates: i
         ratio = jnp.exp(log_prob - mb["log_prob"])
         entropy = masked_entropy(logits, mb["avail"])
         actor_loss = -jnp.mean(clipped_surrogate(ratio, mb["advantage"], cfg.clip)) - cfg.entropy_coef * jnp.mean(entropy)
-        critic_loss = 0.5 * jnp.mean((net.value(params["critic"], mb["state"]) - mb["return"]) ** 2)
+        prediction = net.value(params["critic"], mb["state"], mb["obs"])
+        critic_loss = 0.5 * jnp.mean(value_loss(prediction, mb["prediction"], mb["return"]))
         return actor_loss + critic_loss, {"actor_loss": actor_loss, "critic_loss": critic_loss, "entropy": jnp.mean(entropy),
                                            "approx_kl": jnp.mean((ratio - 1) - (log_prob - mb["log_prob"])),
                                            "clip_frac": jnp.mean(jnp.abs(ratio - 1) > cfg.clip)}
@@ -351,7 +431,7 @@ def make_update(task, net: SmaxActorCritic, cfg: SmaxPPOConfig, total_updates: i
         (_, env_state, view, ep_return, hidden, _, key), (traj, finished) = jax.lax.scan(
             rollout_step, (params, runner["env_state"], runner["view"], runner["ep_return"], hidden0, stats, key),
             None, length=T)
-        last_value = net.value(params["critic"], view.state)
+        last_value = net.value(params["critic"], view.state, view.obs)
         if norm:
             last_value = value_denormalise(stats, last_value)
         advantage = gae_advantages(traj["reward"], traj["value"], traj["done"][..., None].astype(jnp.float32),
@@ -362,13 +442,13 @@ def make_update(task, net: SmaxActorCritic, cfg: SmaxPPOConfig, total_updates: i
             returns = value_normalise(stats, returns)
         if recurrent:
             # Sequences: the batch stays time-major [T, E, ...]; minibatches take whole environments.
-            batch = {name: traj[name] for name in ("obs", "state", "avail", "actions", "log_prob")}
+            batch = {name: traj[name] for name in ("obs", "state", "avail", "actions", "log_prob", "prediction")}
             batch["hidden0"] = hidden0
             batch["resets"] = jnp.concatenate([jnp.zeros((1, E), bool), traj["done"][:-1]])  # hidden0 is already reset
             batch["return"] = returns
         else:
             positions = lambda x: x.reshape(T * E, *x.shape[2:])
-            batch = {name: positions(traj[name]) for name in ("obs", "state", "avail", "actions", "log_prob")}
+            batch = {name: positions(traj[name]) for name in ("obs", "state", "avail", "actions", "log_prob", "prediction")}
             batch["return"] = positions(returns)
             advantage = positions(advantage)
         batch["advantage"] = (advantage - advantage.mean()) / (advantage.std() + 1e-8)
@@ -492,7 +572,8 @@ def _training_programs(map_name: str, cfg: SmaxPPOConfig, total_updates: int):
 
     task = SmaxTask(map_name)
     net = SmaxActorCritic(task.spec.num_agents, task.spec.action_dim, cfg.actor_hidden, cfg.critic_hidden,
-                          gru_hidden=cfg.gru_hidden if cfg.actor == "gru" else None)
+                          gru_hidden=cfg.gru_hidden if cfg.actor == "gru" else None, critic_input=cfg.critic_input,
+                          orthogonal_init=cfg.orthogonal_init)
     return (task, net, *make_update(task, net, cfg, total_updates))
 
 

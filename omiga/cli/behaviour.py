@@ -13,7 +13,7 @@ import json
 
 from omiga.behaviour.matd3 import MATD3Config
 from omiga.behaviour.ppo import PPOConfig
-from omiga.behaviour.smax_mappo import SMAX_TASK_PREFIX, SmaxPPOConfig
+from omiga.behaviour.smax_mappo import PRESETS, SMAX_TASK_PREFIX, SmaxPPOConfig
 from omiga.cli.options import add_config_flags, checked, given
 from omiga.config import PositiveInt, config_replace
 from omiga.errors import OmigaInputError
@@ -35,6 +35,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="continue the run in --out from its checkpoint (with options: change e.g. a learning rate from here on)")
     t.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="set a trainer config field by name (JSON value), e.g. --set actor_lr=1e-4")
+    t.add_argument("--preset", choices=tuple(PRESETS), default=None,
+                   help="SMAX only: start from JaxMARL's IPPO or MAPPO settings for SMAX (docs/smax.md); flags override them")
     t.add_argument("--quiet", action="store_true", help="no progress display")
     group = t.add_argument_group("trainer options (fields of PPOConfig / MATD3Config / SmaxPPOConfig; defaults are the chosen trainer's)")
     add_config_flags(group, [PPOConfig, MATD3Config, SmaxPPOConfig], PREFIX, show_defaults=False)
@@ -50,9 +52,13 @@ def _trainer(task: str, algo: str | None) -> str:
     return algo or "happo"
 
 
-def _default_config(trainer: str) -> PPOConfig | MATD3Config | SmaxPPOConfig:
+def _default_config(trainer: str, preset: str | None) -> PPOConfig | MATD3Config | SmaxPPOConfig:
     if trainer == "smax-mappo":
-        return SmaxPPOConfig()
+        from omiga.behaviour.smax_mappo import preset_config
+
+        return preset_config(preset)
+    if preset is not None:
+        raise OmigaInputError("--preset", f"presets are for smax-<map> tasks, got --task {trainer}")
     return MATD3Config() if trainer == "matd3" else PPOConfig(sequential=trainer == "happo")
 
 
@@ -76,7 +82,9 @@ def run_train(args: argparse.Namespace) -> int:
     # config is checked again with these changes applied).
     overrides = _overrides(args)
     trainer = _trainer(args.task, args.algo)
-    config = config_replace(_default_config(trainer), **overrides)
+    if args.resume and args.preset is not None:
+        raise OmigaInputError("--preset", "a resumed run keeps its stored config; give single fields to change instead")
+    config = config_replace(_default_config(trainer, args.preset), **overrides)
     if trainer == "matd3":
         from omiga.behaviour.matd3 import train
     elif trainer == "smax-mappo":
