@@ -669,3 +669,27 @@ def test_a_record_trained_with_another_config_is_stale_and_trains_again(tmp_path
     assert not is_recorded(tmp_path, "stale", "custom", bc)
     bc_path.write_text(json.dumps({**record, "algo_config": before, "env": "smax"}))
     assert is_recorded(tmp_path, "stale", "custom", bc)
+
+
+def test_a_record_on_a_dataset_rebuilt_since_is_stale_in_the_sweep_and_the_report(tmp_path):
+    """A run on a registered dataset whose registry checksum changed since (SMAX's datasets after the reward
+    became SMAC's) trained on other data: the sweep trains the cell again and the report marks it."""
+    from omiga.bench.cells import stale_differences
+    from omiga.bench.suites import Cell, Protocol
+    from omiga.datasets.registry import load_registry
+
+    name = "hopper-3x1-medium-lite"
+    checksum = load_registry()["datasets"][name]["checksum"]
+    cell = Cell("bc", name, (), Protocol(steps=100, seeds=(0,), eval_every=0, checkpoint_every=100))
+    config = json.loads(json.dumps(cell.trained_config()))
+    path = record_path(tmp_path, "rebuilt", "custom", cell.slug, 0)
+    path.parent.mkdir(parents=True)
+    record = {**_minimal_record("bc", 0, 100, config), "dataset": name, "env": "mamujoco", "overrides": {}}
+    path.write_text(json.dumps({**record, "dataset_checksum": checksum}))
+    assert is_recorded(tmp_path, "rebuilt", "custom", cell)
+    assert stale_differences(read_record(path)) == ()
+    path.write_text(json.dumps({**record, "dataset_checksum": "0" * 64}))
+    assert not is_recorded(tmp_path, "rebuilt", "custom", cell)
+    rebuilt = f"dataset rebuilt since (checksum {'0' * 12}, now {checksum[:12]})"
+    assert f"stale: recorded with {rebuilt}: trains again" in cell_state(tmp_path / "runs", tmp_path, "rebuilt", "custom", cell)
+    assert stale_differences(read_record(path)) == (rebuilt,)

@@ -16,7 +16,7 @@ from functools import cache
 from pathlib import Path
 from typing import Any
 
-from omiga.bench.records import trained_algo_config
+from omiga.bench.records import dataset_rebuilt, trained_algo_config
 from omiga.errors import OmigaInputError
 
 Record = dict[str, Any]
@@ -27,7 +27,7 @@ QUALITY_ORDER = ("expert", "good", "medium", "medium-replay", "medium-expert", "
 ALGO_ORDER = ("bc", "bcq-ma", "cql-ma", "icq", "omar", "omiga", "omiga-w/o-w", "omiga-local-w")
 DTYPES = ("float32", "bfloat16")
 
-STALE_MARK = "†"   # a cell trained with an earlier config than it trains with now (:func:`stale_differences`)
+STALE_MARK = "†"   # a cell trained with an earlier config, or dataset, than it trains with now (:func:`stale_differences`)
 DIVERGED_MARK = "‡"   # a cell with a seed whose critic diverged (:func:`diverged`)
 
 
@@ -85,11 +85,13 @@ def _column(record: Record, settings: dict[str, Any]) -> str:
 
 def stale_differences(record: Record) -> tuple[str, ...]:
     """How the config ``record`` trained with differs from what its algorithm, dataset and overrides train now
-    (:func:`omiga.bench.suites.config_differences`), e.g. ``policy_distribution tanh-gaussian (now gaussian)``;
-    empty where it is current. ``omiga bench`` trains a cell with such records again."""
+    (:func:`omiga.bench.suites.config_differences`), e.g. ``policy_distribution tanh-gaussian (now gaussian)``,
+    and whether its dataset was rebuilt since (:func:`omiga.bench.records.dataset_rebuilt`); empty where it is
+    current. ``omiga bench`` trains a cell with such records again."""
     config, discrete = trained_algo_config(record)
+    rebuilt = dataset_rebuilt(record)
     return _stale_differences(record["algo"], str(record["dataset"]), json.dumps(record["overrides"], sort_keys=True),
-                              json.dumps(config, sort_keys=True), discrete)
+                              json.dumps(config, sort_keys=True), discrete) + ((rebuilt,) if rebuilt else ())
 
 
 def is_stale(runs: Iterable[Record]) -> bool:

@@ -209,6 +209,19 @@ def trained_algo_config(record: dict[str, Any]) -> tuple[dict[str, Any], bool]:
     return record.get("algo_config") or {}, record.get("env") in DISCRETE_ENV_FAMILIES
 
 
+def dataset_rebuilt(record: dict[str, Any]) -> str | None:
+    """Where a registered dataset was rebuilt since the run trained on it (its registry checksum is no longer
+    the record's ``dataset_checksum``, e.g. SMAX's datasets after the reward became SMAC's), the difference in
+    words; None where it is the same file, or the dataset is not the registry's."""
+    from omiga.datasets.registry import load_registry
+
+    entry = load_registry()["datasets"].get(str(record.get("dataset")))
+    recorded, now = record.get("dataset_checksum"), (entry or {}).get("checksum")
+    if recorded is None or now is None or recorded == now:
+        return None
+    return f"dataset rebuilt since (checksum {recorded[:12]}, now {now[:12]})"
+
+
 def load_records(paths: Iterable[str | Path]) -> list[dict[str, Any]]:
     """Every run record under the given files or folders (folders are searched for ``seed<k>.json``)."""
     records: list[dict[str, Any]] = []

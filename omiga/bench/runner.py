@@ -41,7 +41,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from omiga.bench.records import (DEVICES_SEPARATOR, code_version, read_record, record_path, trained_algo_config,
+from omiga.bench.records import (DEVICES_SEPARATOR, code_version, dataset_rebuilt, read_record, record_path, trained_algo_config,
                                  write_record)
 from omiga.bench.suites import Cell, Suite
 from omiga.errors import OmigaInputError
@@ -100,6 +100,8 @@ def _recorded_state(records_dir: str | Path, suite: str, protocol: str, cell: Ce
         if record["final"]["step"] != cell.protocol.steps:
             return "missing"
         differences.update(cell.config_differences(*trained_algo_config(record)))
+        if rebuilt := dataset_rebuilt(record):
+            differences.add(rebuilt)
     return f"stale: recorded with {', '.join(sorted(differences))}" if differences else "done"
 
 
@@ -122,7 +124,7 @@ def shared_records(records_dir: str | Path, suite: str, protocol: str,
             continue
         if (record.get("train_config", {}).get("out_dir") == cell.run_key and record["seed"] in cell.protocol.seeds
                 and record["final"]["step"] == cell.protocol.steps
-                and not cell.config_differences(*trained_algo_config(record))):
+                and not cell.config_differences(*trained_algo_config(record)) and not dataset_rebuilt(record)):
             found.setdefault(source, {})[record["seed"]] = record
     for source, by_seed in found.items():
         if set(by_seed) == set(cell.protocol.seeds):

@@ -1,6 +1,6 @@
 """The report's markdown tables and the notes under them: results laid out like the paper's Table 1, the
-published table, stale and diverged cells, protocols and settings, OMIGA against its data and BC, and the
-mixed-precision comparison; and the points of the alpha and ablation figures."""
+published table, stale and diverged cells, protocols and settings, OMIGA against its data, its behaviour policy and
+BC, and the mixed-precision comparison; and the points of the alpha and ablation figures."""
 
 from __future__ import annotations
 
@@ -9,13 +9,12 @@ from collections.abc import Callable, Iterable
 from typing import Any
 
 import numpy as np
-import scipy.stats
 
 from omiga.bench.cells import (DIVERGED_MARK, STALE_MARK, Record, column_order, dataset_order, diverged, group,
                                is_lite, is_stale, load_published, stale_differences, trained_dtypes)
 from omiga.bench.records import trained_algo_config
 from omiga.bench.statistics import (SETTLE_WINDOW, SIGNIFICANCE, against, drift_text, finals, has_final, mean_std,
-                                    precision_comparisons, score_metric, verdict, welch)
+                                    one_sample, precision_comparisons, score_metric, verdict, welch)
 
 
 def pm(values: np.ndarray, digits: int = 1) -> str:
@@ -89,8 +88,9 @@ def stale_text(records: list[Record]) -> str | None:
                 lines.append(f"- {dataset}, {column}: {', '.join(differences)}")
     if not lines:
         return None
-    return (f"{STALE_MARK} Stale: trained with another config than the cell trains with now (a default or a paper "
-            "setting changed since), so the next `omiga bench` of the suite trains it again:\n\n" + "\n".join(lines))
+    return (f"{STALE_MARK} Stale: trained with another config or dataset than the cell trains with now (a default or a "
+            "paper setting changed, or the dataset was rebuilt, since), so the next `omiga bench` of the suite trains it "
+            "again:\n\n" + "\n".join(lines))
 
 
 def divergence_text(records: list[Record]) -> str | None:
@@ -271,38 +271,74 @@ def ablation_bars(records: list[Record]) -> tuple[list[str], dict[str, list[tupl
     return datasets, bars, stale
 
 
-def omiga_against_data_and_bc(records: list[Record]) -> str | None:
+def behaviour_policy_of(record: Record, registry: dict[str, Any]) -> tuple[dict[str, Any], int] | None:
+    """The best of the noise-free behaviour policy returns (``behaviour_policies``) of the registry dataset a record
+    trained on, and how many policies it is the best of; None where the record's dataset is not the registry's
+    (another name, or its checksum: the dataset was rebuilt since) or its policies are not measured."""
+    from omiga.datasets.registry import BEHAVIOUR_POLICIES, best_behaviour_policy
+
+    entry = registry["datasets"].get(record["dataset"])
+    if entry is None or entry.get("checksum") != record["dataset_checksum"] or not entry.get(BEHAVIOUR_POLICIES):
+        return None
+    return best_behaviour_policy(entry), len(entry[BEHAVIOUR_POLICIES])
+
+
+def omiga_against_data_and_bc(records: list[Record], registry: dict[str, Any] | None = None) -> str | None:
     """Per dataset with both an ``omiga`` and a ``bc`` column (no overrides): whether OMIGA's final return is
-    above its data's mean episode return (one-sample t-test over seeds) and above BC's (Welch's t-test), each
-    side marked :data:`STALE_MARK` where stale and :data:`DIVERGED_MARK` where a seed diverged; None when no
-    dataset has both."""
+    above its data's mean episode return and above its behaviour policy's noise-free return (the best policy's,
+    from ``registry``, default the committed one: :func:`behaviour_policy_of`; one-sample t-tests over seeds), and
+    above BC's (Welch's t-test), and whether BC's is above the policy's; each side marked :data:`STALE_MARK` where
+    stale and :data:`DIVERGED_MARK` where a seed diverged; None when no dataset has both."""
+    if registry is None:
+        from omiga.datasets.registry import load_registry
+
+        registry = load_registry()
     cells = group(records, "dataset", "column")
     rows = []
     for dataset in dataset_order(records):
         if (dataset, "omiga") not in cells or (dataset, "bc") not in cells:
             continue
         omiga, bc = finals(cells[dataset, "omiga"]), finals(cells[dataset, "bc"])
-        data = float(cells[dataset, "omiga"][0]["behaviour_return"]["mean"])
-        p_data = float(scipy.stats.ttest_1samp(omiga, data).pvalue) if len(omiga) > 1 else float("nan")
+        first = cells[dataset, "omiga"][0]
+        data = float(first["behaviour_return"]["mean"])
         _, p_bc, _ = welch(omiga, bc)
-        steps = cells[dataset, "omiga"][0]["final"]["step"]
+        steps = first["final"]["step"]
         marked = {c: pm(values) + (f" {STALE_MARK}" if is_stale(cells[dataset, c]) else "")
                   + (f" {DIVERGED_MARK}" if any(diverged(r) for r in cells[dataset, c]) else "")
                   for c, values in (("omiga", omiga), ("bc", bc))}
-        rows.append(row([dataset, f"{steps:,}", f"{data:.1f}", marked["omiga"], marked["bc"],
-                         against(omiga.mean() - data, p_data, "above its data", "below its data", "level with its data"),
-                         against(omiga.mean() - bc.mean(), p_bc, "above BC", "below BC", "level with BC")]))
+        found = behaviour_policy_of(first, registry)
+        if found is None:
+            policy_cells = ["-", "-", "-"]
+        else:
+            best, count = found
+            policy = float(best["mean"])
+            policy_cells = [f"{policy:.1f}" + (f" (best of {count})" if count > 1 else ""),
+                            against(omiga.mean() - policy, one_sample(omiga, policy), "above its policy",
+                                    "below its policy", "level with its policy"),
+                            against(bc.mean() - policy, one_sample(bc, policy), "above its policy", "below its policy",
+                                    "level with its policy")]
+        rows.append(row([dataset, f"{steps:,}", f"{data:.1f}", policy_cells[0], marked["omiga"], marked["bc"],
+                         against(omiga.mean() - data, one_sample(omiga, data), "above its data", "below its data",
+                                 "level with its data"),
+                         policy_cells[1],
+                         against(omiga.mean() - bc.mean(), p_bc, "above BC", "below BC", "level with BC"),
+                         policy_cells[2]]))
     if not rows:
         return None
-    return ("Final return per seed. Against the data: a one-sample t-test of OMIGA's seeds against the data's mean "
-            "episode return; against BC: Welch's t-test. Two-sided, at p < "
-            f"{SIGNIFICANCE}; with 2 or 3 seeds only large differences show."
+    return ("Final return per seed. Against the data: a one-sample t-test of the seeds against the data's mean "
+            "episode return. Against the policy: the same test against the noise-free return of the data's behaviour "
+            "policy (each agent's mean action, or on SMAX its most probable available action; the best policy's where "
+            "the data hold several; `behaviour_policies` in the registry, 32 episodes or more), so a method that only "
+            "takes the noise out of the data is level with it; `-` where the record's dataset is not the registry's "
+            "(rebuilt since) or its policies are not measured. Both references are taken as exact. Against BC: Welch's "
+            f"t-test. Two-sided, at p < {SIGNIFICANCE}; with 2 or 3 seeds only large differences show."
             + (f" {STALE_MARK}: a stale cell, as in the table above; its comparison is with a config the suite no "
                "longer trains." if any(STALE_MARK in line for line in rows) else "")
             + (f" {DIVERGED_MARK}: a seed's critic diverged, as listed under the table above; its final return is "
                "in the mean." if any(DIVERGED_MARK in line for line in rows) else "") + "\n\n"
-            + "\n".join([row(["dataset", "steps", "data", "OMIGA", "BC", "OMIGA vs data", "OMIGA vs BC"]),
-                         "|---|---:|---:|---:|---:|---|---|", *rows]))
+            + "\n".join([row(["dataset", "steps", "data", "policy", "OMIGA", "BC", "OMIGA vs data", "OMIGA vs policy",
+                              "OMIGA vs BC", "BC vs policy"]),
+                         "|---|---:|---:|---:|---:|---:|---|---|---|---|", *rows]))
 
 
 def _speed_cell(comparison: dict[str, Any]) -> str:
