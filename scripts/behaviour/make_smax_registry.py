@@ -1,15 +1,18 @@
 """Select a SMAX map's behaviour policies, build its datasets and write their registry entries and cards.
 
-    python scripts/behaviour/make_smax_registry.py smax-6h_vs_8z [--run runs/behaviour/smax-6h_vs_8z-mappo]
+    python scripts/behaviour/make_smax_registry.py smax-6h_vs_8z --run runs/behaviour/smax-6h_vs_8z-ippo
 
-1. Every policy file of the MAPPO run (``omiga behaviour train --task smax-<map>``) is rolled out for
+1. Every policy file of the run (``omiga behaviour train --task smax-<map>``, MAPPO or, with the observation
+   critic, IPPO) is rolled out for
    ``--select-episodes`` episodes (sampled actions, as the datasets are): mean return and win rate.
 2. Per quality, the policy whose mean return lies in the quality's bin on SMAC's 20-point scale (poor < 10,
    medium 10 to 15, good >= 15) and is nearest the paper's dataset mean is chosen; a quality whose bin no
    policy reached gets no dataset, and ``selection.json`` says so. The chosen files are copied to
    ``omiga/registry/checkpoints/smax-<map>/<quality>.policy.msgpack``.
 3. Datasets ``smax-<map>-<quality>`` (1000 episodes) and ``-lite`` (100) are built and recorded, plus the
-   paper's mixed datasets (half of each of two qualities) on the maps that have them; then the cards.
+   paper's mixed datasets (half of each of two qualities) on the maps that have them; then the cards. The
+   map's earlier datasets, cards and policy files that this selection does not rebuild are removed, so the
+   registry never names a dataset whose recipe's policy is gone.
 4. The run's training record (``progress.csv``) is kept as ``checkpoints/smax-<map>/training.csv`` and
    drawn, with the chosen policies marked, as ``docs/datasets/smax-<map>_training.png``.
 Nothing in the registry or the cards is typed by hand.
@@ -95,16 +98,35 @@ def training_curve(task: str, csv_path: Path, chosen: dict[str, dict | None], pn
     plt.close(fig)
 
 
+def trainer_of(config: dict) -> str:
+    """'ippo' where the run's critic saw each agent's own view, else 'mappo' (the centralised critic)."""
+    return "ippo" if config.get("critic_input") == "observation" else "mappo"
+
+
+def remove_stale(registry: dict, task: str, kept: list[str], target_dir: Path, qualities: list[str]) -> list[str]:
+    """Drop the task's registry entries not in ``kept`` (their cards and histograms too) and the policy files
+    of qualities not reached; returns the names removed."""
+    stale = [n for n, e in registry["datasets"].items() if e["task"] == task and n not in kept]
+    for name in stale:
+        del registry["datasets"][name]
+        for suffix in (".md", "_returns.png"):
+            (REPO / "docs" / "datasets" / f"{name}{suffix}").unlink(missing_ok=True)
+    for path in target_dir.glob("*.policy.msgpack"):
+        if path.name.split(".")[0] not in qualities:
+            path.unlink()
+    return stale
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("task", help="smax-<map>")
-    ap.add_argument("--run", type=Path, help="the MAPPO run folder (default runs/behaviour/<task>-mappo)")
+    ap.add_argument("--run", type=Path, required=True, help="the behaviour run folder (omiga behaviour train --out)")
     ap.add_argument("--select-episodes", type=int, default=64, help="episodes per policy for the selection (>= 1)")
     ap.add_argument("--random-episodes", type=int, default=200, help="episodes of the random-policy reference (>= 1)")
     args = ap.parse_args()
     task, map_name = args.task, smax_map_of(args.task)
     smax_map = MAPS[map_name]
-    run = args.run or REPO / "runs" / "behaviour" / f"{task}-mappo"
+    run = args.run
     means = PAPER_MEANS[smax_map.smac_map]
     print(f"{task}: evaluating the policies of {run.name}", flush=True)
     rows = evaluate_policies(map_name, run, args.select_episodes)
@@ -115,14 +137,17 @@ def main() -> None:
         if row is not None:
             shutil.copyfile(run / "policies" / row["file"], target_dir / f"{quality}.policy.msgpack")
     trained = load_msgpack(run / "checkpoint.msgpack")
-    selection = {"task": task, "run": run.name, "trainer": "mappo", "config": json.loads(trained["config"]),
+    config = json.loads(trained["config"])
+    trainer = trainer_of(config)
+    selection = {"task": task, "run": run.name, "trainer": trainer, "config": config,
                  "resumes": [json.loads(line) for line in (run / "resumes.jsonl").read_text().splitlines()]
                  if (run / "resumes.jsonl").exists() else [], "select_episodes": args.select_episodes,
                  "bins": {q: list(b) for q, b in BINS.items()}, "paper_means": means, "policies": rows,
                  "chosen": chosen, "unreached": [q for q, row in chosen.items() if row is None]}
     write_atomic(target_dir / "selection.json", (json.dumps(selection, indent=1) + "\n").encode())
     shutil.copyfile(run / "progress.csv", target_dir / "training.csv")
-    training_curve(task, target_dir / "training.csv", chosen, REPO / "docs" / "datasets" / f"{task}_training.png")
+    training_curve(task, target_dir / "training.csv", chosen, REPO / "docs" / "datasets" / f"{task}_training.png",
+                   trainer.upper())
 
     registry = json.loads(reg.REGISTRY_FILE.read_text())
     spec = smax_spec(map_name)
@@ -144,8 +169,8 @@ def main() -> None:
             name = f"{task}-{quality}{suffix}"
             steps = [chosen[q]["step"] for q in quality.split("-")]
             entry = {"task": task, "quality": quality, "size": size, "recipe": recipe, "checksum": None,
-                     "source": f"mappo behaviour policies of {task} (omiga scripts/behaviour)",
-                     "behaviour": {"trainer": "mappo", "env_steps": " + ".join(map(str, steps)), "runs": [run.name],
+                     "source": f"{trainer} behaviour policies of {task} (omiga scripts/behaviour)",
+                     "behaviour": {"trainer": trainer, "env_steps": " + ".join(map(str, steps)), "runs": [run.name],
                                    "policies": [f"{task}/{q}.policy.msgpack" for q in quality.split("-")]},
                      "target_return": means.get(quality), "card": f"docs/datasets/{name}.md"}
             registry["datasets"][name] = entry
@@ -164,6 +189,9 @@ def main() -> None:
     current = json.loads(reg.REGISTRY_FILE.read_text())   # keep entries other processes wrote meanwhile
     current["tasks"][task] = registry["tasks"][task]
     current["datasets"].update({n: registry["datasets"][n] for n in names})
+    removed = remove_stale(current, task, names, target_dir, [q for q, row in chosen.items() if row is not None])
+    if removed:
+        print(f"removed the earlier datasets {', '.join(removed)}", flush=True)
     reg.save_registry(current)
     write_index(current)
     print(json.dumps({"chosen": {q: r and {"step": r["step"], "return_mean": round(r["return_mean"], 2)} for q, r in chosen.items()},
