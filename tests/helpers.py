@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import json
 import os
 import shlex
 from types import ModuleType
@@ -281,3 +282,21 @@ def reference_gaussian_log_prob(distribution: str, out: np.ndarray, actions: np.
         centre, value, jacobian = np.tanh(mean), a, 0.0
     per_dim = -0.5 * ((value - centre) / np.exp(log_std)) ** 2 - log_std - 0.5 * np.log(2 * np.pi) - jacobian
     return np.sum(per_dim * mask, axis=-1)
+
+
+def train_and_evaluate(run_cli: Any, dataset: Path, run: Path) -> tuple[dict[str, Any], dict[str, Any]]:
+    """`omiga train` ``dataset`` into ``run`` for 200 steps with an evaluation every 100 (one episode, a small
+    network), then `omiga eval` the run over 2 episodes; both must succeed with finite returns. Returns the run's
+    results.json and the evaluation's JSON."""
+    code, out, err = run_cli("train", "--dataset", dataset, "--steps", "200", "--eval-every", "100",
+                             "--eval-episodes", "1", "--log-every", "100", "--hidden", "32,32", "--out", run,
+                             "--no-progress", "--no-tensorboard")
+    assert code == 0, err
+    results = json.loads((run / "results.json").read_text())
+    assert [entry["step"] for entry in results["history"]] == [100, 200]
+    assert np.isfinite(results["final"]["return_mean"]).all()
+    code, out, err = run_cli("eval", run, "--episodes", "2", "--json")
+    assert code == 0, err
+    evaluated = json.loads(out)
+    assert np.isfinite(evaluated["return_mean"]).all()
+    return results, evaluated

@@ -21,7 +21,7 @@ import h5py
 import numpy as np
 import pytest
 
-from helpers import LIMIT, N_ACTIONS, N_AGENTS, Exploit, make_smac_episode, write_paper_mujoco
+from helpers import LIMIT, N_ACTIONS, N_AGENTS, Exploit, make_smac_episode, train_and_evaluate, write_paper_mujoco
 from omiga.data.format import MultiAgentDataset, load_dataset, save_dataset
 from omiga.data.importers import import_mamujoco_hdf5, import_smac_torch, parse_paper_name
 from omiga.errors import OmigaInputError
@@ -308,19 +308,9 @@ def test_the_readmes_import_flow_trains_and_evaluates_in_real_mamujoco(tmp_path:
     np.testing.assert_array_equal(dataset.episode_lengths, [1000, 40, 30])
     np.testing.assert_array_equal(dataset.truncated[np.cumsum(dataset.episode_lengths) - 1], [True, False, False])
 
-    run = tmp_path / "run"
-    code, out, err = run_cli("train", "--dataset", imported, "--steps", "200", "--eval-every", "100",
-                             "--eval-episodes", "1", "--log-every", "100", "--hidden", "32,32", "--out", run,
-                             "--no-progress", "--no-tensorboard")
-    assert code == 0, err
-    results = json.loads((run / "results.json").read_text())
-    assert [entry["step"] for entry in results["history"]] == [100, 200]
-    assert np.isfinite(results["final"]["return_mean"]).all()
+    results, evaluated = train_and_evaluate(run_cli, imported, tmp_path / "run")
     assert results["run"]["learner_spec"]["num_agents"] == 3 and results["run"]["learner_spec"]["obs_dim"] == 14
-    code, out, err = run_cli("eval", run, "--episodes", "2", "--json")
-    assert code == 0, err
-    evaluated = json.loads(out)
-    assert evaluated["step"] == 200 and len(evaluated["return_mean"]) == 1 and np.isfinite(evaluated["return_mean"]).all()
+    assert evaluated["step"] == 200 and len(evaluated["return_mean"]) == 1
 
 
 # -------------------------------------------------------------------------------------------- SMAC
