@@ -32,17 +32,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     info.add_argument("--bins", type=checked(PositiveInt), default=20, help="bins of the return histogram (an integer >= 1; default 20)")
     info.set_defaults(func=run_info)
 
-    imp = commands.add_parser("import", help="convert the paper's MuJoCo HDF5 or SMAC torch files")
+    imp = commands.add_parser("import", help="convert the paper's MuJoCo HDF5 or SMAC torch files, or og-marl's vaults")
     imp.add_argument("--format", required=True, choices=FORMATS, help="layout of SRC")
-    imp.add_argument("src", type=Path, help="the paper's file (a directory of episode files for smac-torch)")
+    imp.add_argument("src", type=Path, help="the paper's file (a directory of episode files for smac-torch; for "
+                                            "og-marl-vault a <scenario>.vlt folder or one of its dataset folders)")
     imp.add_argument("out", type=Path, help="omiga dataset file to write")
-    imp.add_argument("--scenario", help="task, e.g. Hopper or 5m_vs_6m (MuJoCo: default from the file name)")
+    imp.add_argument("--scenario", help="task, e.g. Hopper or 5m_vs_6m (MuJoCo: default from the file name; "
+                                        "og-marl-vault: og-marl's SOURCE/ENV/SCENARIO, e.g. "
+                                        "og_marl/gymnasium_mamujoco/2halfcheetah, default from SRC's folders)")
     imp.add_argument("--agent-conf", help="MaMuJoCo agent layout, e.g. 3x1 (default from the file name)")
-    imp.add_argument("--quality", help="quality label, e.g. medium (MuJoCo: default from the file name)")
+    imp.add_argument("--quality", help="quality label, e.g. medium (MuJoCo: default from the file name; "
+                                       "og-marl-vault: the dataset's uid, e.g. Good or Medium-Replay)")
     imp.add_argument("--episode-limit", type=checked(PositiveInt),
                      help="time limit (an integer >= 1); episodes of exactly this length count as truncated (MuJoCo default 1000)")
     imp.add_argument("--max-episodes", type=checked(PositiveInt),
-                     help="smac-torch only: import at most this many episodes (an integer >= 1)")
+                     help="smac-torch and og-marl-vault: import at most this many episodes (an integer >= 1)")
     imp.set_defaults(func=run_import)
 
     register_factory(commands)
@@ -99,11 +103,12 @@ def return_histogram(returns: np.ndarray, bins: int = 20, width: int = 40) -> li
     return lines
 
 
-def describe_ends(ends: dict[str, int], limit: int | None) -> str:
+def describe_ends(ends: dict[str, int], limit: int | None,
+                  flagged: str = "the paper's loaders counted them as terminal") -> str:
     """How an import's episodes ended (:func:`omiga.data.importers.episode_ends`); ``limit`` is the time limit, None
-    when none was known."""
-    at_limit = (f"{ends['time_limit']:,} at the {limit}-step time limit, imported as truncated (the paper's loaders "
-                "counted them as terminal)") if limit else "none at a time limit (no --episode-limit given)"
+    when none was known; ``flagged`` says how the source marked time-limit ends."""
+    at_limit = (f"{ends['time_limit']:,} at the {limit}-step time limit, imported as truncated ({flagged})"
+                if limit else "none at a time limit (no --episode-limit given)")
     cut_off = f"; {ends['cut_off']:,} cut off before their end, truncated" if ends["cut_off"] else ""
     return f"{ends['terminal']:,} terminal; {at_limit}{cut_off}"
 
@@ -124,21 +129,42 @@ def run_import(args: argparse.Namespace) -> int:
         raise OmigaInputError(args.out, "the output would overwrite the source")
     if args.format == "mamujoco-hdf5":
         if args.max_episodes is not None:
-            raise OmigaInputError("--max-episodes", "is only supported with --format smac-torch")
+            raise OmigaInputError("--max-episodes", "is only supported with --format smac-torch or og-marl-vault")
         dataset = import_mamujoco_hdf5(args.src, scenario=args.scenario, agent_conf=args.agent_conf,
                                        quality=args.quality,
                                        episode_limit=1000 if args.episode_limit is None else args.episode_limit)
-    else:
-        if args.agent_conf is not None:
-            raise OmigaInputError("--agent-conf", "is only supported with --format mamujoco-hdf5")
+    elif args.agent_conf is not None:
+        raise OmigaInputError("--agent-conf", "is only supported with --format mamujoco-hdf5")
+    elif args.format == "smac-torch":
         dataset = import_smac_torch(args.src, scenario=args.scenario or "", quality=args.quality or "",
                                     episode_limit=args.episode_limit, max_episodes=args.max_episodes)
+    else:
+        dataset = _import_og_marl_vault(args)
     checksum = save_dataset(dataset, args.out)
-    skipped = dataset.metadata.extra.get("skipped_episodes", 0)
+    extra = dataset.metadata.extra
+    skipped = extra.get("skipped_episodes", 0)
     # SMAC files carry no time limit of their own: only --episode-limit gives one
-    limit = dataset.metadata.episode_limit if args.format == "mamujoco-hdf5" or args.episode_limit else None
+    limit = dataset.metadata.episode_limit if args.format != "smac-torch" or args.episode_limit else None
+    og_marl = extra.get("og_marl")
+    flagged = {} if og_marl is None else {"flagged": f"{og_marl['time_limit_ends_flagged_terminal']:,} of them "
+                                                     "flagged terminal in the vault"}
     print(f"wrote {args.out}: {dataset.num_transitions:,} transitions in {dataset.num_episodes:,} episodes "
-          f"({describe_ends(dataset.metadata.extra['episode_ends'], limit)}), checksum {checksum[:16]}")
+          f"({describe_ends(extra['episode_ends'], limit, **flagged)}), checksum {checksum[:16]}")
     if skipped:
         print(f"skipped {skipped} episode(s) whose agents' trajectories differ in length")
+    for note in [] if og_marl is None else og_marl["notes"]:
+        print(f"note: {note}")
     return 0
+
+
+def _import_og_marl_vault(args: argparse.Namespace) -> MultiAgentDataset:
+    """One dataset of an og-marl vault; MaMuJoCo's local views are checked against the adapter's agent sizes."""
+    from omiga.data.og_marl import import_og_marl_vault
+    from omiga.envs.mamujoco import mamujoco_spec
+
+    def env_sizes(scenario: str, agent_conf: str, agent_obsk: int) -> tuple[tuple[int, ...], tuple[int, ...]]:
+        spec = mamujoco_spec(scenario, agent_conf, agent_obsk)
+        return spec.obs_sizes, spec.action_sizes
+
+    return import_og_marl_vault(args.src, uid=args.quality, scenario=args.scenario, episode_limit=args.episode_limit,
+                                max_episodes=args.max_episodes, env_sizes=env_sizes)

@@ -1,6 +1,7 @@
 """Importers for the paper's own data releases, converted to :class:`~omiga.data.format.MultiAgentDataset`.
 
-Two formats:
+Two formats here, and a third, ``og-marl-vault`` (og-marl's flashbax Vaults, OMIGA's datasets among them), in
+:mod:`omiga.data.og_marl`:
 
 ``mamujoco-hdf5`` (:func:`import_mamujoco_hdf5`)
     The paper's multi-agent MuJoCo files (e.g. ``Hopper-v2-3x1-medium.hdf5``) with keys ``s``
@@ -79,7 +80,7 @@ from omiga.data.format import DatasetMetadata, MultiAgentDataset, check_finite, 
 from omiga.data.memory import describe_array, format_bytes, require_memory
 from omiga.errors import OmigaInputError
 
-FORMATS = ("mamujoco-hdf5", "smac-torch")
+FORMATS = ("mamujoco-hdf5", "smac-torch", "og-marl-vault")
 
 CHUNK_BYTES = 8 << 20  # bytes of the paper's s, o, a, r read at a time
 _CHUNK_WORK = 12  # peak memory of a chunk in multiples of its size (float64 working copies while decoding 's')
