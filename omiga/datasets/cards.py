@@ -236,7 +236,10 @@ def write_index(registry: dict[str, Any], cards_dir: Path | None = None) -> Path
                      f"{e['episodes']:,} | {e['returns']['mean']:.{digits}f} ± {e['returns']['std']:.{digits}f} | {wins} | "
                      f"{e.get('target_return') or '-'} |")
     lines += ["", "Mixed datasets (half of each of two qualities): `omiga datasets mix <task>-<a> <task>-<b>`.",
-              "How the datasets and behaviour policies are made: [BEHAVIOUR.md](BEHAVIOUR.md).", "", *VERIFICATION.splitlines()]
+              "How the datasets and behaviour policies are made: [BEHAVIOUR.md](BEHAVIOUR.md).",
+              "og-marl's datasets (flashbax Vaults, OMIGA's own among them), where to download them, how they map onto "
+              "omiga's tasks and which published numbers to compare with: [og-marl.md](og-marl.md).", "",
+              *VERIFICATION.splitlines()]
     path = cards_dir / "README.md"
     write_atomic(path, "\n".join(lines).encode())
     return path
