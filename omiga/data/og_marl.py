@@ -500,8 +500,6 @@ def import_og_marl_vault(path: str | Path, *, uid: str | None = None, scenario: 
         outside = 0
     else:
         actions = np.asarray(actions, np.float32)
-        # og-marl's PadObsandActs drops the entries past an agent's own actuators before the step
-        actions = actions * (np.arange(actions.shape[2]) < action_sizes[:, None])
         outside = int(np.count_nonzero(np.abs(actions[rows]) > 1))
         avail = None
 
