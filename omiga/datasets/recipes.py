@@ -158,9 +158,11 @@ def rollout(task: str, policy, transitions: int, seed: int, num_envs: int = DEFA
 
 
 @lru_cache(maxsize=8)
-def _smax_episodes(map_name: str, actor_hidden: tuple[int, ...] | None, gru_hidden: int | None = None):
+def _smax_episodes(map_name: str, actor_hidden: tuple[int, ...] | None, gru_hidden: int | None = None,
+                   greedy: bool = False):
     """(task, jitted ``episodes(actor_params, keys [C]) -> rows [C, L, ...]``) of a map and actor architecture
-    (None: uniform random available actions; ``gru_hidden``: a recurrent actor of that hidden size). The actor's
+    (None: uniform random available actions; ``gru_hidden``: a recurrent actor of that hidden size; ``greedy``: each
+    agent's most probable available action instead of a sample). The actor's
     parameters are an argument, not constants, and the function is built once per map and architecture: one
     compilation serves every policy of a training run."""
     import jax
@@ -168,7 +170,7 @@ def _smax_episodes(map_name: str, actor_hidden: tuple[int, ...] | None, gru_hidd
 
     from omiga.behaviour.smax_mappo import SmaxActorCritic
     from omiga.envs.smax import SmaxTask
-    from omiga.nets.policies import categorical_sample
+    from omiga.nets.policies import categorical_mode, categorical_sample
 
     task = SmaxTask(map_name)
     spec = task.spec
@@ -192,7 +194,7 @@ def _smax_episodes(map_name: str, actor_hidden: tuple[int, ...] | None, gru_hidd
                 hidden, logits = net.actor_step(params, hidden, view.obs)
             else:
                 logits = jnp.zeros((N, K)) if net is None else net.logits(params, view.obs)
-            actions = categorical_sample(k_act, logits, view.avail)
+            actions = categorical_mode(logits, view.avail) if greedy else categorical_sample(k_act, logits, view.avail)
             out = task.step(k_env, env_state, actions)
             if recurrent:
                 hidden = jnp.where(out.terminal | out.truncated, 0.0, hidden)
@@ -207,10 +209,12 @@ def _smax_episodes(map_name: str, actor_hidden: tuple[int, ...] | None, gru_hidd
 
 
 def smax_rollout(map_name: str, policy, episodes: int, seed: int, quality: str = "", source: str = "",
-                 extra: dict[str, Any] | None = None, progress: Callable[[int], None] | None = None) -> MultiAgentDataset:
+                 extra: dict[str, Any] | None = None, progress: Callable[[int], None] | None = None,
+                 greedy: bool = False) -> MultiAgentDataset:
     """``episodes`` whole episodes of SMAX ``map_name`` under ``policy`` (a
     :class:`omiga.behaviour.smax_mappo.SmaxPolicy`, feed-forward or recurrent, or None for uniform random
-    available actions)."""
+    available actions); ``greedy``: the policy without its sampling noise, each agent taking its most probable
+    available action."""
     import jax
     import jax.numpy as jnp
 
@@ -218,12 +222,14 @@ def smax_rollout(map_name: str, policy, episodes: int, seed: int, quality: str =
         raise OmigaInputError("episodes", f"must be > 0, got {episodes}")
     if policy is not None and policy.header.get("scenario") != map_name:
         raise OmigaInputError("policy", f"policy was trained on {policy.header.get('task')}, not smax-{map_name}")
+    if greedy and policy is None:
+        raise OmigaInputError("greedy", "needs a policy: uniform random actions have no most probable one")
     if policy is None:
         task, run_chunk = _smax_episodes(map_name, None)
     elif policy.recurrent:
-        task, run_chunk = _smax_episodes(map_name, tuple(policy.header["hidden"]), policy.gru_hidden)
+        task, run_chunk = _smax_episodes(map_name, tuple(policy.header["hidden"]), policy.gru_hidden, greedy)
     else:
-        task, run_chunk = _smax_episodes(map_name, tuple(policy.header["hidden"]))
+        task, run_chunk = _smax_episodes(map_name, tuple(policy.header["hidden"]), None, greedy)
     spec = task.spec
     N, O, K, S, L = spec.num_agents, spec.obs_dim, spec.action_dim, spec.state_dim, spec.episode_limit
     params = None if policy is None else policy.params

@@ -46,7 +46,11 @@ def load_registry(path: str | os.PathLike | None = None) -> dict[str, Any]:
 
 @lru_cache(maxsize=4)
 def _load_cached(path: str, _mtime: int) -> dict[str, Any]:
-    return json.loads(Path(path).read_text())
+    registry = json.loads(Path(path).read_text())
+    for name, entry in registry.get("datasets", {}).items():
+        if BEHAVIOUR_POLICIES in entry and (problem := behaviour_policies_problem(entry[BEHAVIOUR_POLICIES])):
+            raise OmigaInputError(path, f"dataset '{name}': {BEHAVIOUR_POLICIES}: {problem}")
+    return registry
 
 
 def save_registry(registry: dict[str, Any], path: str | os.PathLike | None = None) -> None:
@@ -69,6 +73,64 @@ def _task_of(task: str) -> str:
     if task.startswith(SMAX_TASK_PREFIX):
         return task
     return task_key(*parse_task(task))
+
+
+# ------------------------------------------------------------------------- behaviour policies' returns
+# Each entry's ``behaviour_policies`` (written by scripts/behaviour/policy_returns.py): for every distinct behaviour
+# policy of the dataset, in recipe order, its noise-free return in the dataset's environment -- the Gaussian policies'
+# mean action, the SMAX policies' most probable available action -- over ``episodes`` episodes from ``seed``:
+# ``[{"policy", "episodes", "seed", "mean", "std"[, "win_rate"]}, ...]`` (std over episodes, ddof 0 as the data's).
+BEHAVIOUR_POLICIES = "behaviour_policies"
+MIN_POLICY_EPISODES = 32
+_POLICY_KEYS = {"policy", "episodes", "seed", "mean", "std"}
+
+
+def recipe_policy_files(name: str, registry: dict[str, Any] | None = None) -> list[str]:
+    """The distinct behaviour policy files of registry dataset ``name``, in the order its recipe first uses them:
+    a recipe's ``policy`` and its ``policies`` (each a file or ``{"policy": file, ...}``), a concatenation's or
+    mix's parts followed. A null policy (uniform random actions) has no noise-free version and is left out."""
+    registry = registry or load_registry()
+    if name not in registry["datasets"]:
+        raise OmigaInputError(name, f"unknown dataset (known: {', '.join(dataset_names(registry)) or 'none'})")
+    recipe = registry["datasets"][name]["recipe"]
+    found = [recipe.get("policy")]
+    found += [item.get("policy") if isinstance(item, dict) else item for item in recipe.get("policies", [])]
+    for part in recipe.get("parts", []):
+        found += recipe_policy_files(part, registry)
+    return list(dict.fromkeys(p for p in found if isinstance(p, str)))
+
+
+def behaviour_policies_problem(value: Any) -> str | None:
+    """What is wrong with a ``behaviour_policies`` value (None: nothing)."""
+    if not isinstance(value, list):
+        return f"expected a list, got {type(value).__name__}"
+    for i, item in enumerate(value):
+        if not isinstance(item, dict):
+            return f"item {i}: expected an object, got {type(item).__name__}"
+        keys = set(item)
+        if not _POLICY_KEYS <= keys <= _POLICY_KEYS | {"win_rate"}:
+            missing, extra = sorted(_POLICY_KEYS - keys), sorted(keys - _POLICY_KEYS - {"win_rate"})
+            return f"item {i}: " + "; ".join(([f"missing {', '.join(missing)}"] if missing else [])
+                                             + ([f"unknown {', '.join(extra)}"] if extra else []))
+        if not isinstance(item["policy"], str) or not item["policy"]:
+            return f"item {i}: policy must be a policy file name, got {item['policy']!r}"
+        for key, low in (("episodes", MIN_POLICY_EPISODES), ("seed", 0)):
+            if type(item[key]) is not int or item[key] < low:
+                return f"item {i} ({item['policy']}): {key} must be an integer >= {low}, got {item[key]!r}"
+        for key in ("mean", "std") + (("win_rate",) if "win_rate" in item else ()):
+            number = item[key]
+            if type(number) not in (int, float) or number != number or abs(number) == float("inf"):
+                return f"item {i} ({item['policy']}): {key} must be a finite number, got {number!r}"
+        if item["std"] < 0 or not 0 <= item.get("win_rate", 0) <= 1:
+            return f"item {i} ({item['policy']}): std must be >= 0 and win_rate in [0, 1]"
+    if len({item["policy"] for item in value}) != len(value):
+        return "a policy is listed twice"
+    return None
+
+
+def best_behaviour_policy(entry: dict[str, Any]) -> dict[str, Any] | None:
+    """The behaviour policy of highest noise-free mean return of a registry entry (None: none measured)."""
+    return max(entry.get(BEHAVIOUR_POLICIES) or (), key=lambda item: item["mean"], default=None)
 
 
 # --------------------------------------------------------------------------- the paper's settings

@@ -53,3 +53,7 @@ for q in expert medium medium-replay; do   # side by side, then medium-expert + 
     python scripts/behaviour/make_registry.py ant-2x4 --sizes lite full --qualities $q --no-cards --episode-order finish &
 done; wait
 python scripts/behaviour/make_registry.py ant-2x4 --sizes lite full --qualities medium-expert
+
+# 4. the noise-free return of every dataset's behaviour policies (each policy once; entries that have it are
+#    skipped, so rerun it with --force NAME ... after a dataset is rebuilt), into the registry and the cards
+python scripts/behaviour/policy_returns.py
