@@ -81,11 +81,40 @@ def describe(dataset: MultiAgentDataset, path: Path, bins: int = 20) -> list[str
         ("action sizes", f"{dataset.action_sizes.tolist()} {kind}" + (", with action masks" if dataset.avail is not None else "")),
         ("returns", f"mean {stats['mean']:.2f}  std {stats['std']:.2f}  min {stats['min']:.2f}  max {stats['max']:.2f}"),
     ]
+    policy, each_policy = behaviour_policy_lines(path, meta.extra.get("registry_name"))
+    rows.append(("behaviour policy", policy))
     width = max(len(name) for name, _ in rows)
-    lines = [f"{name:<{width}}  {value}" for name, value in rows]
+    lines = [f"{name:<{width}}  {value}" for name, value in rows] + each_policy
     lines.append("return histogram (episodes per bin):")
     lines += return_histogram(dataset.episode_returns(), bins=bins)
     return lines
+
+
+def behaviour_policy_lines(path: Path, registry_name: str | None) -> tuple[str, list[str]]:
+    """``info``'s behaviour-policy row of a dataset file (the noise-free return of its behaviour policies, from the
+    registry entry the file is an identical or equivalent build of) and, for several policies, a line per policy."""
+    from omiga.datasets import registry as reg
+
+    entry = reg.load_registry()["datasets"].get(registry_name or "")
+    if entry is None or reg.build_verdict(path, entry.get("checksum")) == "built":
+        return "unknown (not a build of a registry dataset)", []
+    items = entry.get(reg.BEHAVIOUR_POLICIES)
+    if items is None:
+        return f"not measured yet for {registry_name} (scripts/behaviour/policy_returns.py)", []
+    if not items:
+        return "none (uniform random actions)", []
+
+    def value(item: dict) -> str:
+        wins = f", {100 * item['win_rate']:.1f}% won" if "win_rate" in item else ""
+        return f"{item['mean']:.2f} ± {item['std']:.2f}{wins}"
+
+    episodes = "/".join(sorted({str(item["episodes"]) for item in items}))
+    if len(items) == 1:
+        return f"{items[0]['policy']}: noise-free return {value(items[0])} over {episodes} episodes", []
+    best = reg.best_behaviour_policy(entry)
+    width = max(len(item["policy"]) for item in items)
+    return (f"{len(items)} policies, noise-free return over {episodes} episodes each; best {value(best)} "
+            f"({best['policy']})", [f"  {item['policy']:<{width}}  {value(item)}" for item in items])
 
 
 def return_histogram(returns: np.ndarray, bins: int = 20, width: int = 40) -> list[str]:

@@ -71,15 +71,19 @@ def run_list(args) -> int:
         b = e.get("behaviour", {})
         cached = reg.dataset_path(name).exists()
         digits = 1 if "win_rate" in e else 0   # SMAX returns live on a 20-point scale
+        best, count = reg.best_behaviour_policy(e), len(e.get(reg.BEHAVIOUR_POLICIES) or ())
+        policy = "-" if best is None else (f"{best['mean']:.{digits}f} ± {best['std']:.{digits}f}"
+                                           + (f" (best of {count})" if count > 1 else ""))
         rows.append((name, f"{e.get('transitions', 0):,}", f"{e.get('episodes', 0):,}",
                      f"{r.get('mean', float('nan')):.{digits}f} ± {r.get('std', float('nan')):.{digits}f}",
-                     f"{r.get('min', float('nan')):.{digits}f} / {r.get('max', float('nan')):.{digits}f}",
+                     f"{r.get('min', float('nan')):.{digits}f} / {r.get('max', float('nan')):.{digits}f}", policy,
                      f"{100 * e['win_rate']:.0f}%" if "win_rate" in e else "-",
                      str(e.get("target_return") or "-"), f"{b.get('trainer', '-')}", "yes" if cached else "no"))
     if not rows:
         print("no datasets in the registry" + (f" for task {args.task}" if args.task else ""))
         return 0
-    header = ("dataset", "transitions", "episodes", "return mean ± std", "min / max", "win rate", "target", "behaviour", "cached")
+    header = ("dataset", "transitions", "episodes", "return mean ± std", "min / max", "policy, noise-free", "win rate",
+              "target", "behaviour", "cached")
     widths = [max(len(str(x)) for x in col) for col in zip(header, *rows)]
     for row in (header, *rows):
         print("  ".join(str(x).ljust(w) for x, w in zip(row, widths)))
@@ -92,6 +96,8 @@ def run_list(args) -> int:
                 print(f"{task}: normalisation references random {t['random_return']['mean']:.1f}, expert {t['expert_return']['mean']:.1f}")
             else:
                 print(f"{task}: random-policy return {t['random_return']['mean']:.2f} (SMAC's 20-point scale, no normalised score)")
+    print("\npolicy, noise-free: the return of the data's behaviour policy without its action noise (the best one "
+          "where there are several), from the registry")
     print(f"\ncache: {reg.data_dir()}")
     return 0
 

@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from omiga.datasets import registry as reg
 from omiga.fileio import write_atomic
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -49,6 +50,68 @@ def _table_head(entry: dict[str, Any], how: str, digits: int) -> list[str]:
     ]
 
 
+# A dataset with more behaviour policies than this (medium-replay's snapshots) shows their spread in its table and
+# each policy in a collapsible table below it.
+LISTED_POLICIES = 3
+
+
+def _policy_name(item: dict[str, Any]) -> str:
+    return f"`{item['policy']}`"
+
+
+def _policy_value(item: dict[str, Any], digits: int, task_refs: dict[str, Any]) -> str:
+    """One policy's noise-free return: mean ± std, with the normalised score (MaMuJoCo) or the win rate (SMAX)."""
+    text = f"{item['mean']:.{digits}f} ± {item['std']:.{digits}f}"
+    if "win_rate" in item:
+        return text + f" ({100 * item['win_rate']:.1f}% won)"
+    if "expert_return" in task_refs:
+        rand, exp = task_refs["random_return"]["mean"], task_refs["expert_return"]["mean"]
+        return text + f" (normalised {100.0 * (item['mean'] - rand) / (exp - rand):.1f})"
+    return text
+
+
+def policy_returns_text(entry: dict[str, Any], digits: int, task_refs: dict[str, Any]) -> str:
+    """The card table's value of the behaviour policies' noise-free returns: each policy, or for more than
+    :data:`LISTED_POLICIES` the best, median and worst of them."""
+    items = entry.get(reg.BEHAVIOUR_POLICIES)
+    if items is None:
+        return "not measured yet (`scripts/behaviour/policy_returns.py`)"
+    if not items:
+        return "- (no policy file: uniform random actions)"
+    if len(items) == 1:
+        return _policy_value(items[0], digits, task_refs)
+    if len(items) <= LISTED_POLICIES:
+        return "; ".join(f"{_policy_name(i)}: {_policy_value(i, digits, task_refs)}" for i in items)
+    ranked = sorted(items, key=lambda i: i["mean"])
+    best, median, worst = ranked[-1], ranked[(len(ranked) - 1) // 2], ranked[0]
+    return (f"best {_policy_name(best)}: {_policy_value(best, digits, task_refs)}; median {median['mean']:.{digits}f}, "
+            f"worst {worst['mean']:.{digits}f}, over {len(items)} policies (each below)")
+
+
+def _policy_lines(entry: dict[str, Any], digits: int, task_refs: dict[str, Any]) -> list[str]:
+    """What the card says under its table about the behaviour policies' noise-free returns: how they were measured,
+    and each policy in a collapsible table where the table row gives only their spread."""
+    items = entry.get(reg.BEHAVIOUR_POLICIES)
+    if not items:
+        return []
+    acting = ("its most probable available action" if "win_rate" in items[0]
+              else "its Gaussian policy's mean action, clipped to [-1, 1]")
+    best = reg.best_behaviour_policy(entry)
+    episodes = sorted({i["episodes"] for i in items})
+    seeds = sorted({i["seed"] for i in items})
+    lines = [f"Noise-free return of a behaviour policy: each agent takes {acting}, instead of the sampled action "
+             f"the data holds; {' / '.join(map(str, episodes))} episodes from environment seed "
+             f"{' / '.join(map(str, seeds))} in the dataset's environment (`scripts/behaviour/policy_returns.py`). "
+             f"The data's mean return is {entry['returns']['mean']:.{digits}f}, the best policy's "
+             f"{best['mean']:.{digits}f}.", ""]
+    if len(items) > LISTED_POLICIES:
+        lines += [f"<details><summary>Noise-free return of each of the {len(items)} behaviour policies</summary>", "",
+                  "| policy | episodes | return mean ± std |", "|---|---:|---:|",
+                  *(f"| {_policy_name(i)} | {i['episodes']} | {_policy_value(i, digits, task_refs)} |" for i in items),
+                  "", "</details>", ""]
+    return lines
+
+
 def _table_tail(entry: dict[str, Any]) -> list[str]:
     """The card table's last rows every dataset has: episode ends, checksum and build time."""
     return [
@@ -83,10 +146,12 @@ def card_markdown(name: str, entry: dict[str, Any], task_refs: dict[str, Any], h
         f"with `agent_obsk=1`, episode limit {task_refs['episode_limit']}), quality **{entry['quality']}**, size **{entry['size']}**.",
         "",
         *_table_head(entry, how, digits=1),
+        f"| behaviour policy's noise-free return | {policy_returns_text(entry, 1, task_refs)} |",
         f"| target return (paper's dataset) | {target if target is not None else '-'} |",
         f"| normalised score of the mean | {norm:.1f} |",
         *_table_tail(entry),
         "",
+        *_policy_lines(entry, 1, task_refs),
         f"![return histogram]({histogram_name})",
         "",
         "## Normalisation references",
@@ -120,9 +185,7 @@ def smax_run_settings(task: str) -> str:
     (``omiga/registry/checkpoints/<task>/selection.json``); "-" without one."""
     import json
 
-    from omiga.datasets.registry import CHECKPOINT_ROOT
-
-    path = CHECKPOINT_ROOT / task / "selection.json"
+    path = reg.CHECKPOINT_ROOT / task / "selection.json"
     config = json.loads(path.read_text()).get("config", {}) if path.exists() else {}
     return ", ".join(text.format(config[key]) for key, text in _RUN_SETTINGS if key in config) or "-"
 
@@ -145,10 +208,12 @@ def smax_card_markdown(name: str, entry: dict[str, Any], task_refs: dict[str, An
         f"episode limit {task_refs['episode_limit']}, rewards scaled so a won episode returns about 20), quality "
         f"**{entry['quality']}**, size **{entry['size']}**.{standin}", "",
         *_table_head(entry, how, digits=2),
+        f"| behaviour policy's noise-free return | {policy_returns_text(entry, 2, task_refs)} |",
         f"| behaviour run settings | {smax_run_settings(entry['task'])} |",
         f"| win rate | {100 * entry['win_rate']:.1f}% |",
         f"| target return (paper's dataset) | {entry.get('target_return') if entry.get('target_return') is not None else '-'} |",
         *_table_tail(entry), "",
+        *_policy_lines(entry, 2, task_refs),
         f"![return histogram]({histogram_name})", "",
         f"Training curve of the behaviour run, the chosen policies marked: ![training]({entry['task']}_training.png)", "",
         f"Uniformly random available actions return {task_refs['random_return']['mean']:.2f} "
@@ -175,7 +240,12 @@ def write_card(name: str, entry: dict[str, Any], task_refs: dict[str, Any], retu
                cards_dir: Path | None = None) -> Path:
     cards_dir = Path(cards_dir) if cards_dir else CARDS_DIR
     histogram_png(returns, cards_dir / histogram_name(name), f"{name}: {len(returns)} episodes")
-    path = cards_dir / f"{name}.md"
+    return write_card_text(name, entry, task_refs, cards_dir)
+
+
+def write_card_text(name: str, entry: dict[str, Any], task_refs: dict[str, Any], cards_dir: Path | None = None) -> Path:
+    """Write a card's markdown alone (its histogram stays as it is: the data have not changed)."""
+    path = (Path(cards_dir) if cards_dir else CARDS_DIR) / f"{name}.md"
     write_atomic(path, card_text(name, entry, task_refs).encode())
     return path
 
@@ -226,15 +296,18 @@ built on one CPU differ in their last bits on another):
 def write_index(registry: dict[str, Any], cards_dir: Path | None = None) -> Path:
     cards_dir = Path(cards_dir) if cards_dir else CARDS_DIR
     lines = ["# Datasets", "", "*Generated by `scripts/behaviour/make_registry.py` and `make_smax_registry.py`; do not edit by hand.*", "",
-             "| dataset | behaviour | transitions | episodes | return mean ± std | win rate | target |", "|---|---|---|---|---|---|---|"]
+             "| dataset | behaviour | transitions | episodes | return mean ± std | win rate | best behaviour policy, noise-free "
+             "| target |", "|---|---|---|---|---|---|---|---|"]
     for name in sorted(registry["datasets"]):
         e = registry["datasets"][name]
         b = e.get("behaviour", {})
         digits = 1 if "win_rate" in e else 0
         wins = f"{100 * e['win_rate']:.0f}%" if "win_rate" in e else "-"
+        best = reg.best_behaviour_policy(e)
+        policy = "-" if best is None else f"{best['mean']:.{digits}f} ± {best['std']:.{digits}f}"
         lines.append(f"| [{name}]({name}.md) | {b.get('trainer', '-')} @ {b.get('env_steps', '-')} | {e['transitions']:,} | "
                      f"{e['episodes']:,} | {e['returns']['mean']:.{digits}f} ± {e['returns']['std']:.{digits}f} | {wins} | "
-                     f"{e.get('target_return') or '-'} |")
+                     f"{policy} | {e.get('target_return') or '-'} |")
     lines += ["", "Mixed datasets (half of each of two qualities): `omiga datasets mix <task>-<a> <task>-<b>`.",
               "How the datasets and behaviour policies are made: [BEHAVIOUR.md](BEHAVIOUR.md).",
               "og-marl's datasets (flashbax Vaults, OMIGA's own among them), where to download them, how they map onto "
