@@ -601,6 +601,40 @@ def test_omiga_is_tested_against_its_data_and_bc_per_dataset() -> None:
     assert tables.omiga_against_data_and_bc(cells.prepare(records[-3:])) is None
 
 
+def test_omiga_and_bc_are_tested_against_the_behaviour_policys_noise_free_return() -> None:
+    """The policy column is the best of the registry entry's ``behaviour_policies`` (how many it is the best of
+    said), OMIGA and BC are each tested against it with scipy's one-sample t-test; a record whose dataset checksum is
+    not the entry's (the dataset was rebuilt since), or an entry without the field, shows ``-``."""
+    import scipy.stats
+
+    records = [make_record("table1-mujoco", d, a, s) for d in ("hopper-3x1-medium-lite", "ant-2x4-medium-lite")
+               for a in ("bc", "omiga") for s in SEEDS]
+    records += [{**make_record("table1-mujoco", "hopper-3x1-expert-lite", a, s), "dataset_checksum": "1" * 64}
+                for a in ("bc", "omiga") for s in SEEDS]
+    policies = [{"policy": f"hopper-3x1/{q}.policy.msgpack", "episodes": 32, "seed": 0, "mean": mean, "std": 5.0}
+                for q, mean in (("a", 300.0), ("b", 700.0))]
+    registry = {"datasets": {"hopper-3x1-medium-lite": {"checksum": "0" * 64, "behaviour_policies": policies},
+                             "hopper-3x1-expert-lite": {"checksum": "0" * 64, "behaviour_policies": policies},
+                             "ant-2x4-medium-lite": {"checksum": "0" * 64}}}
+    text = tables.omiga_against_data_and_bc(cells.prepare(records), registry)
+    header = table_row(text, "dataset")
+    assert header[:4] == ["dataset", "steps", "data", "policy"] and header[-3:] == ["OMIGA vs policy", "OMIGA vs BC", "BC vs policy"]
+    hopper = dict(zip(header, table_row(text, "hopper-3x1-medium-lite")))
+    assert hopper["policy"] == "700.0 (best of 2)"
+    for algo, column in (("omiga", "OMIGA vs policy"), ("bc", "BC vs policy")):
+        seeds = np.array([final_return("hopper-3x1-medium-lite", algo, s) for s in SEEDS])
+        p = scipy.stats.ttest_1samp(seeds, 700.0).pvalue
+        word = "above" if seeds.mean() > 700.0 and p < 0.05 else "below" if p < 0.05 else "level with"
+        assert hopper[column] == (f"{word} its policy (p = {p:.3g})" if p < 0.05 else f"level with its policy (p = {p:.3f})")
+    assert hopper["BC vs policy"].startswith("below its policy")   # BC's 600 + 7 s^2 against 700
+    for dataset in ("hopper-3x1-expert-lite", "ant-2x4-medium-lite"):   # rebuilt since; not measured
+        shown = dict(zip(header, table_row(text, dataset)))
+        assert [shown[c] for c in ("policy", "OMIGA vs policy", "BC vs policy")] == ["-", "-", "-"]
+        assert shown["OMIGA vs data"].startswith(("above", "below", "level"))
+    one = {"datasets": {"hopper-3x1-medium-lite": {"checksum": "0" * 64, "behaviour_policies": policies[:1]}}}
+    assert table_row(tables.omiga_against_data_and_bc(cells.prepare(records), one), "hopper-3x1-medium-lite")[3] == "300.0"
+
+
 def test_committed_report_is_the_one_the_committed_records_generate(tmp_path: Path,
                                                                     monkeypatch: pytest.MonkeyPatch) -> None:
     """results/report is never edited by hand: regenerated from results/records (as ``make report`` does, with the
@@ -642,7 +676,7 @@ def test_cells_trained_with_an_earlier_config_are_marked_and_listed_under_their_
         "\n\n- hopper-3x1-medium-lite, omiga: policy_distribution tanh-gaussian (now gaussian)")
     assert tables.ablation_bars(mixed)[2] == {"bc": [False], "omiga": [True]}  # hatched in the ablation figure
     (versus,) = [line for line in tables.omiga_against_data_and_bc(mixed).splitlines() if line.startswith("| hopper")]
-    omiga_cell, bc_cell = versus.strip("| ").split(" | ")[3:5]
+    omiga_cell, bc_cell = versus.strip("| ").split(" | ")[4:6]
     assert omiga_cell.endswith(f" {cells.STALE_MARK}") and cells.STALE_MARK not in bc_cell
     two_datasets = cells.prepare(mixed + [make_record("ablation-w", "ant-2x4-medium-lite", algo, seed)
                                            for algo in ("bc", "omiga") for seed in SEEDS])
@@ -733,7 +767,7 @@ def test_seeds_whose_critic_diverged_are_marked_and_listed_under_their_table() -
     assert text.endswith(f":\n\n- hopper-3x1-medium-lite, omiga, seed 1: mean q_tot 475.9 at step 668,000, bounds "
                          f"[0.0, 400.0]; final return {final:.1f}")
     (versus,) = [line for line in tables.omiga_against_data_and_bc(records).splitlines() if line.startswith("| hopper")]
-    omiga_cell, bc_cell = versus.strip("| ").split(" | ")[3:5]
+    omiga_cell, bc_cell = versus.strip("| ").split(" | ")[4:6]
     assert omiga_cell.endswith(f" {cells.DIVERGED_MARK}") and cells.DIVERGED_MARK not in bc_cell
 
     healthy = cells.prepare([_with_check(r) for r in omiga] + bc)

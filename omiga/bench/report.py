@@ -105,7 +105,7 @@ def table_section(suite: str, protocol: str, records: list[Record], out_dir: Pat
         parts += ["### Ablation of w", f"![ablation]({folder}/ablation.png)"]
     versus = omiga_against_data_and_bc(records)
     if versus:
-        parts += ["### OMIGA against its data and BC", versus]
+        parts += ["### OMIGA against its data, its behaviour policy and BC", versus]
     precision = precision_section(records)
     if precision:
         parts += ["### Mixed precision", precision]

@@ -1,5 +1,6 @@
-"""The report's statistics, from a cell's runs: seed means and spreads, learning curves, Welch's t-test and
-the tests of the mixed-precision comparison (bfloat16 against float32, and late drift of each side's returns).
+"""The report's statistics, from a cell's runs: seed means and spreads, learning curves, Welch's t-test, the
+one-sample t-test against a fixed return (the data's, its behaviour policy's) and the tests of the mixed-precision
+comparison (bfloat16 against float32, and late drift of each side's returns).
 
 Seed statistics are over a cell's seeds: mean and sample standard deviation (ddof 1).
 """
@@ -58,6 +59,12 @@ def welch(a: np.ndarray, b: np.ndarray) -> tuple[float, float, float]:
         return float("nan"), float("nan"), float("nan")
     test = scipy.stats.ttest_ind(a, b, equal_var=False)
     return float(test.statistic), float(test.pvalue), float(test.df)
+
+
+def one_sample(values: np.ndarray, reference: float) -> float:
+    """Two-sided one-sample t-test of ``values`` (seed returns) against ``reference``, taken as exact: p, NaN for
+    one value."""
+    return float(scipy.stats.ttest_1samp(values, reference).pvalue) if len(values) > 1 else float("nan")
 
 
 def against(mean_difference: float, p: float, above: str, below: str, level: str) -> str:
