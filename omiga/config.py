@@ -168,11 +168,13 @@ def describe_range(annotation: Any) -> str | None:
     base, meta = _split(annotation)
     origin = typing.get_origin(base)
     if origin is Literal:
-        return "one of " + ", ".join(repr(v) for v in typing.get_args(base))
-    if origin in (typing.Union, types.UnionType):
-        options = [a for a in typing.get_args(base) if a is not type(None)]
-        inner = describe_range(options[0]) if len(options) == 1 else None
-        return None if inner is None else f"{inner}, or none"
+        choices = typing.get_args(base)
+        return repr(choices[0]) if len(choices) == 1 else "one of " + ", ".join(repr(v) for v in choices)
+    if origin in (typing.Union, types.UnionType):   # e.g. a number or 'auto' (OMIGA's alpha), or none
+        options = [describe_range(a) for a in typing.get_args(base) if a is not type(None)]
+        if None in options:
+            return None
+        return " or ".join(options) + (", or none" if type(None) in typing.get_args(base) else "")
     if base is bool:
         return "true or false"
     if origin is tuple:

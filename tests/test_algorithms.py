@@ -6,7 +6,8 @@ actions; each kind on 3 agents and on one of 1 or 6, so that both sizes are cove
 few hundred updates, the logged return estimates inside the bounds the rewards allow, actions inside [-1, 1]
 (padded dimensions zero) or among the available ones, checkpoint save / load giving identical actions, the
 same seed giving identical numbers, a seed's numbers independent of the seeds vmapped beside it, and a
-bit-exact resume. A new algorithm is covered by registering it; nothing here names one.
+bit-exact resume. A new algorithm is covered by registering it; nothing here names one, except the options run
+through the contract once more (``VARIANTS``) because they change a learner's state.
 """
 
 from __future__ import annotations
@@ -36,6 +37,10 @@ SMALL = {"hidden": (16, 16), "mixer_hidden": 8, "vae_hidden": (16, 16)}
 # distinct shape is one more XLA compile per algorithm, the suite's main cost.
 SHAPES = [(6, False), (1, True)]
 STEPS, CHUNK = 200, 50
+# Options whose learner state or update differ from the registered default's, run through the contract once more:
+# OMIGA's alpha 'auto' keeps its running reward variance in the state (resume, seeds vmapped beside each other).
+VARIANTS = [(name, {}) for name in ALGORITHMS] + [("omiga", {"alpha": "auto"})]
+VARIANT_IDS = [name + "".join(f"-{k}={v}" for k, v in options.items()) for name, options in VARIANTS]
 
 
 def _small(name: str) -> dict:
@@ -107,11 +112,11 @@ def _dataset(num_agents: int, discrete: bool):
 
 
 @pytest.mark.parametrize("discrete", [False, True], ids=["continuous", "discrete"])
-@pytest.mark.parametrize("name", list(ALGORITHMS))
-def test_algorithm_contract(name: str, discrete: bool, tmp_path):
+@pytest.mark.parametrize("name, options", VARIANTS, ids=VARIANT_IDS)
+def test_algorithm_contract(name: str, options: dict, discrete: bool, tmp_path):
     """3 agents of different observation and action sizes: the whole contract."""
     dataset = _dataset(3, discrete)
-    learner = make_learner(name, learner_spec(dataset, "global"), **_small(name))
+    learner = make_learner(name, learner_spec(dataset, "global"), **_small(name), **options)
 
     straight = fit(learner, dataset, _config(tmp_path, "straight", STEPS))
     _check_metrics_finite(name, straight.out_dir)

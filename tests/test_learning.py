@@ -80,19 +80,25 @@ SETTINGS: dict[str, dict] = {
     # CQL's 40k steps of BC warm start would cover the whole budget here (an imitating actor); a quarter of it.
     "cql-ma": {"bc_warm_start_steps": 1000},
 }
+# OMIGA again with alpha 'auto' (the same bars): alpha_0 is in units of the data's reward std, which on these one-step
+# games is the spread of the rewards between actions itself, so the optimum asks for a small one (0.02: the
+# continuous game's fixed 0.25 in those units; on the other two games a sharper temperature than their fixed 0.25).
+AUTO = {"alpha": "auto", "alpha_auto_base": 0.02}
+VARIANTS = [(name, {}) for name in ALGORITHMS] + [("omiga", AUTO)]
+VARIANT_IDS = list(ALGORITHMS) + ["omiga-alpha=auto"]
 CONTINUOUS_BAR = 0.75 * continuous_game_reward(np.float64(CONTINUOUS_BEHAVIOUR_MEAN), np.float64(CONTINUOUS_BEHAVIOUR_MEAN))
 
 
-def _overrides(name: str, gamma: float) -> dict:
+def _overrides(name: str, gamma: float, options: dict) -> dict:
     fields = {f.name for f in dataclasses.fields(algorithm_entry(name).config)}
-    return {k: v for k, v in {**BASE, **SETTINGS.get(name, {}), "gamma": gamma}.items() if k in fields}
+    return {k: v for k, v in {**BASE, **SETTINGS.get(name, {}), **options, "gamma": gamma}.items() if k in fields}
 
 
-def _train(name: str, dataset, steps: int, batch_size: int, tmp_path, gamma: float = 0.0):
+def _train(name: str, dataset, steps: int, batch_size: int, tmp_path, gamma: float = 0.0, options: dict | None = None):
     """The learner and each seed's policy params: seeds 0 and 1 for an ``OPTIMAL`` method (both must reach the
     optimum), seed 0 otherwise."""
     seeds = (0, 1) if name in OPTIMAL else (0,)
-    learner = make_learner(name, learner_spec(dataset, "local"), **_overrides(name, gamma))
+    learner = make_learner(name, learner_spec(dataset, "local"), **_overrides(name, gamma, options or {}))
     config = TrainConfig(steps=steps, batch_size=batch_size, seeds=seeds, obs_mode="local", eval_every=0,
                          log_every=steps // 4, checkpoint_every=steps, out_dir=str(tmp_path / "run"),
                          tensorboard=False, progress=False)
@@ -100,10 +106,10 @@ def _train(name: str, dataset, steps: int, batch_size: int, tmp_path, gamma: flo
     return learner, [jax.tree_util.tree_map(lambda x: x[i], params) for i in range(len(seeds))]
 
 
-@pytest.mark.parametrize("name", list(ALGORITHMS))
-def test_discrete_game(name: str, tmp_path):
+@pytest.mark.parametrize("name, options", VARIANTS, ids=VARIANT_IDS)
+def test_discrete_game(name: str, options: dict, tmp_path):
     dataset = matrix_game_dataset()
-    learner, per_seed = _train(name, dataset, 3000, 128, tmp_path)
+    learner, per_seed = _train(name, dataset, 3000, 128, tmp_path, options=options)
     imitation = [int(np.argmax(p)) for p in GAME_BEHAVIOUR]
     for params in per_seed:
         greedy = np.asarray(learner.act(params, jnp.ones((1, 2, 2)), jnp.asarray(dataset.avail[:1]),
@@ -121,10 +127,10 @@ def test_discrete_game(name: str, tmp_path):
             assert payoff > GAME_PAYOFF[imitation[0], imitation[1]], f"{name} played {greedy.tolist()} (payoff {payoff})"
 
 
-@pytest.mark.parametrize("name", list(ALGORITHMS))
-def test_continuous_game(name: str, tmp_path):
+@pytest.mark.parametrize("name, options", VARIANTS, ids=VARIANT_IDS)
+def test_continuous_game(name: str, options: dict, tmp_path):
     dataset = continuous_game_dataset()
-    learner, per_seed = _train(name, dataset, 4000, 128, tmp_path)
+    learner, per_seed = _train(name, dataset, 4000, 128, tmp_path, options=options)
     for params in per_seed:
         joint = np.asarray(learner.act(params, jnp.ones((1, 2, 2)), None, jax.random.PRNGKey(0), True))[0, :, 0]
         reward = float(continuous_game_reward(joint[0], joint[1]))
@@ -167,10 +173,10 @@ def two_step_game_dataset(episodes: int = 2000, seed: int = 0) -> MultiAgentData
         avail=np.ones((rows, n, 2), bool), final_avail=np.ones((episodes, n, 2), bool))
 
 
-@pytest.mark.parametrize("name", list(ALGORITHMS))
-def test_two_step_game_needs_the_bootstrap(name: str, tmp_path):
+@pytest.mark.parametrize("name, options", VARIANTS, ids=VARIANT_IDS)
+def test_two_step_game_needs_the_bootstrap(name: str, options: dict, tmp_path):
     dataset = two_step_game_dataset()
-    learner, per_seed = _train(name, dataset, 800, 128, tmp_path, gamma=TWO_STEP_GAMMA)
+    learner, per_seed = _train(name, dataset, 800, 128, tmp_path, gamma=TWO_STEP_GAMMA, options=options)
     first_step = jnp.asarray(dataset.obs[:1])
     for params in per_seed:
         joint = np.asarray(learner.act(params, first_step, jnp.asarray(dataset.avail[:1]), jax.random.PRNGKey(0),

@@ -11,7 +11,7 @@ import pytest
 from helpers import random_batch, reference_gaussian_log_prob
 
 from omiga.algos import LearnerSpec, make_learner
-from omiga.algos.omiga import policy_weights, td_target, v_objective, weighted_log_likelihood
+from omiga.algos.omiga import auto_temperature, policy_weights, td_target, v_objective, weighted_log_likelihood
 from omiga.nets.mixer import mix
 from omiga.nets.policies import tanh_gaussian_log_prob
 
@@ -62,14 +62,16 @@ def test_tanh_gaussian_log_prob_matches_change_of_variables():
     assert float(got[0]) == pytest.approx(expected, rel=1e-5)
 
 
-@pytest.mark.parametrize("algo", ["omiga", "omiga-w/o-w", "omiga-local-w"])
-@pytest.mark.parametrize("shared", [True, False])
-@pytest.mark.parametrize("distribution", ["gaussian", "tanh-gaussian"])
-def test_update_reports_the_losses_it_minimises(algo, shared, distribution):
-    """The update's q_loss / v_loss / policy_loss equal the losses recomputed from the networks by hand."""
+@pytest.mark.parametrize("algo, shared, distribution, alpha", [
+    (algo, shared, distribution, 3.0) for algo in ("omiga", "omiga-w/o-w", "omiga-local-w") for shared in (True, False)
+    for distribution in ("gaussian", "tanh-gaussian")] + [
+    ("omiga", True, "gaussian", "auto"), ("omiga-w/o-w", False, "tanh-gaussian", "auto")])
+def test_update_reports_the_losses_it_minimises(algo, shared, distribution, alpha):
+    """The update's q_loss / v_loss / policy_loss equal the losses recomputed from the networks by hand; with
+    alpha 'auto' the first update's alpha is alpha_0 x the batch's reward std, and it is logged."""
     spec = LearnerSpec(num_agents=3, obs_dim=5, state_dim=4, action_sizes=(1, 2, 2), discrete=False)
-    learner = make_learner(algo, spec, hidden=(16, 16), mixer_hidden=8, alpha=3.0, shared_params=shared,
-                           policy_distribution=distribution)
+    learner = make_learner(algo, spec, hidden=(16, 16), mixer_hidden=8, alpha=alpha, alpha_auto_base=0.7,
+                           shared_params=shared, policy_distribution=distribution)
     state = learner.init(jax.random.PRNGKey(0))
     batch = random_batch(spec, 32, seed=1)
     new_state, metrics = jax.jit(learner.update)(state, batch, jax.random.PRNGKey(1))
@@ -83,9 +85,14 @@ def test_update_reports_the_losses_it_minimises(algo, shared, distribution):
     w, b = learner.mixer.apply(p["mixer"], batch.state, batch.obs)
     q_tot = jnp.sum(w * learner.q_net.apply(p["q"], batch.obs, batch.actions), -1) + b
     v = learner.v_net.apply(p["v"], batch.obs)
-    z = np.clip(np.asarray(w_reg * (q_t - v) / 3.0), -10, 10)
+    x = np.asarray(w_reg * (q_t - v), np.float64)
+    used_alpha = 0.7 * np.asarray(batch.reward, np.float64).std() if alpha == "auto" else alpha
+    assert ("alpha" in metrics) == (alpha == "auto")   # a fixed-alpha run's metrics keep their columns
+    if alpha == "auto":
+        assert float(metrics["alpha"]) == pytest.approx(used_alpha, rel=1e-4)
+    z = np.clip(x / used_alpha, -10, 10)
     m = max(z.max(), -1.0)
-    expected_v_loss = np.mean(np.exp(z - m) + np.exp(-m) * np.asarray(w_reg * v) / 3.0)
+    expected_v_loss = np.mean(np.exp(z - m) + np.exp(-m) * np.asarray(w_reg * v) / used_alpha)
     out = learner.actor.apply(p["policy"], batch.obs)
     log_prob = reference_gaussian_log_prob(distribution, out, batch.actions, spec.action_mask())
     expected_pi_loss = -np.mean(np.exp(z) * np.asarray(log_prob))
@@ -98,6 +105,136 @@ def test_update_reports_the_losses_it_minimises(algo, shared, distribution):
     leaf = lambda tree: jax.tree_util.tree_leaves(tree)[0]
     np.testing.assert_allclose(np.asarray(leaf(new_state.target["v"])),
                                np.asarray(0.995 * leaf(t["v"]) + 0.005 * leaf(new_state.params["v"])), rtol=1e-5, atol=1e-7)
+
+
+def test_auto_temperature_is_the_data_reward_std_and_scales_with_the_rewards():
+    """alpha 'auto' is alpha_0 x the root of the mean of the batches' reward variances so far; rewards x 10 give
+    alpha x 10 at every step, and with Q and V x 10 (w unchanged) the same policy weights and the same V loss."""
+    rng = np.random.default_rng(4)
+    w = jnp.asarray(rng.uniform(0.2, 2.0, size=(64, 3)), jnp.float32)
+    var = {1: jnp.zeros(()), 10: jnp.zeros(())}
+    batch_vars = []
+    for step in range(6):
+        reward = jnp.asarray(rng.normal(size=64) * 1.5 + 3.0, jnp.float32)
+        alpha, var[1] = auto_temperature(reward, var[1], jnp.asarray(step), 0.8)
+        alpha10, var[10] = auto_temperature(10 * reward, var[10], jnp.asarray(step), 0.8)
+        batch_vars.append(float(np.var(np.asarray(reward, np.float64))))
+        assert float(alpha) == pytest.approx(0.8 * np.sqrt(np.mean(batch_vars)), rel=1e-5)
+        assert float(alpha10) == pytest.approx(10 * float(alpha), rel=1e-5)
+        q = jnp.asarray(rng.normal(size=(64, 3)) * 3, jnp.float32)
+        v = jnp.asarray(rng.normal(size=(64, 3)), jnp.float32)
+        np.testing.assert_allclose(np.asarray(policy_weights(w, 10 * q, 10 * v, alpha10)),
+                                   np.asarray(policy_weights(w, q, v, alpha)), rtol=1e-5)
+        assert float(v_objective(w, 10 * q, 10 * v, alpha10)) == pytest.approx(float(v_objective(w, q, v, alpha)), rel=1e-5)
+    # a constant added to every reward (an alive bonus) does not move it
+    shifted, _ = auto_temperature(reward + 5.0, jnp.zeros(()), jnp.asarray(0), 0.8)
+    first, _ = auto_temperature(reward, jnp.zeros(()), jnp.asarray(0), 0.8)
+    assert float(shifted) == pytest.approx(float(first), rel=1e-5)
+
+
+def test_auto_alpha_is_the_same_in_reward_units_in_training(tmp_path):
+    """Training on a dataset and on the same dataset with rewards x 10, same seeds: every logged alpha is x 10 (it
+    reads the same minibatches' rewards), in each seed of a vmapped pair."""
+    import csv
+    import dataclasses
+
+    from helpers import make_synthetic_dataset
+
+    from omiga.train.fit import TrainConfig, fit
+    from omiga.train.sampler import learner_spec
+
+    dataset = make_synthetic_dataset(num_agents=2, episodes=6, seed=3)
+    logged = {}
+    for scale in (1.0, 10.0):
+        data = dataclasses.replace(dataset, reward=dataset.reward * np.float32(scale))
+        learner = make_learner("omiga", learner_spec(data, "global"), hidden=(8,), mixer_hidden=4, alpha="auto")
+        config = TrainConfig(steps=60, batch_size=16, seeds=(0, 1), obs_mode="global", eval_every=0, log_every=20,
+                             checkpoint_every=60, out_dir=str(tmp_path / str(scale)), tensorboard=False, progress=False)
+        fit(learner, data, config)
+        logged[scale] = [(r["step"], r["seed"], float(r["alpha"])) for r in csv.DictReader((tmp_path / str(scale) / "metrics.csv").open())]
+    assert len(logged[1.0]) == 6 and len({a for *_, a in logged[1.0]}) == 6   # every step and seed its own
+    for (step, seed, alpha), (step10, seed10, alpha10) in zip(logged[1.0], logged[10.0], strict=True):
+        assert (step, seed) == (step10, seed10) and alpha10 == pytest.approx(10 * alpha, rel=1e-5)
+    # and it is the data's reward std: 3 (the default alpha_0) x the std of the rewards, to the batches' noise
+    assert logged[1.0][-1][2] == pytest.approx(3.0 * float(dataset.reward.std()), rel=0.25)
+
+
+class _Scaled:
+    """A critic network whose outputs are ``scale`` x the wrapped one's (the mixer's b, not its weights w): a
+    critic of the same parameters on rewards x scale, which identically initialised networks are not."""
+
+    def __init__(self, net, scale: float, mixer: bool = False):
+        self.net, self.scale, self.mixer = net, scale, mixer
+
+    def apply(self, params, *inputs):
+        out = self.net.apply(params, *inputs)
+        return (out[0], self.scale * out[1]) if self.mixer else self.scale * out
+
+
+@pytest.mark.parametrize("alpha", ["auto", 0.1])
+def test_auto_alpha_training_is_invariant_to_the_reward_scale(alpha):
+    """Rewards x 10, same seed and batches: under alpha 'auto' every update's alpha is 10 x the other run's and the
+    policy weights, and so the policy, stay the same; under a fixed alpha they do not.
+
+    Networks initialised alike do not make a critic x 10 (their outputs start at the same scale, and Adam's steps do
+    not grow with the loss), so the x10 run's Q, V and b are the same networks with outputs scaled by 10: the critic
+    that rewards x 10 ask for. Their losses are then 100 x (Q, mixer) and, with alpha x 10, 1 x (V) the first run's
+    as functions of the parameters, which Adam (without gradient clipping, whose threshold is not scale-free)
+    follows along the same parameter path."""
+    spec = LearnerSpec(num_agents=3, obs_dim=5, state_dim=4, action_sizes=(1, 2, 2), discrete=False)
+    # alpha_0 0.1: weights well away from 1 (at 3 they start near 1, where any alpha would leave them alike)
+    options = dict(hidden=(16, 16), mixer_hidden=8, alpha=alpha, alpha_auto_base=0.1, grad_clip=None,
+                   compute_dtype="float32")
+    plain, scaled = make_learner("omiga", spec, **options), make_learner("omiga", spec, **options)
+    scaled.q_net, scaled.v_net = _Scaled(scaled.q_net, 10.0), _Scaled(scaled.v_net, 10.0)
+    scaled.mixer = _Scaled(scaled.mixer, 10.0, mixer=True)
+    states = dict.fromkeys(("plain", "scaled"), plain.init(jax.random.PRNGKey(5)))   # the same parameters
+    updates = {"plain": jax.jit(plain.update), "scaled": jax.jit(scaled.update)}
+    same_weights = []
+    for step in range(30):
+        batch = random_batch(spec, 64, seed=step)
+        batches = {"plain": batch, "scaled": batch.replace(reward=10.0 * batch.reward)}
+        metrics = {}
+        for run in states:
+            states[run], metrics[run] = updates[run](states[run], batches[run], jax.random.PRNGKey(step))
+        if alpha == "auto":
+            assert float(metrics["scaled"]["alpha"]) == pytest.approx(10 * float(metrics["plain"]["alpha"]), rel=1e-5)
+        same_weights.append(all(float(metrics["scaled"][k]) == pytest.approx(float(metrics["plain"][k]), rel=1e-4)
+                                for k in ("weight_mean", "weight_max")))
+    leaves = {run: jax.tree_util.tree_leaves(states[run].params["policy"]) for run in states}
+    same_policy = all(np.allclose(a, b, rtol=1e-4, atol=1e-6) for a, b in zip(leaves["plain"], leaves["scaled"]))
+    if alpha == "auto":
+        assert all(same_weights) and same_policy
+    else:
+        assert not any(same_weights) and not same_policy
+
+
+def test_fixed_alpha_state_keeps_its_layout():
+    """A fixed-alpha learner's state is the one its checkpoints hold (they load as before); 'auto' adds its
+    running variance."""
+    from flax import serialization
+
+    spec = LearnerSpec(num_agents=2, obs_dim=3, state_dim=4, action_sizes=(1, 1), discrete=False)
+    fixed = make_learner("omiga", spec, hidden=(8,), mixer_hidden=4).init(jax.random.PRNGKey(0))
+    auto = make_learner("omiga", spec, hidden=(8,), mixer_hidden=4, alpha="auto").init(jax.random.PRNGKey(0))
+    assert set(serialization.to_state_dict(fixed)) == {"params", "target", "opt", "step"}
+    assert set(serialization.to_state_dict(auto)) == {"params", "target", "opt", "step", "reward_var"}
+
+
+def test_alpha_auto_from_the_command_line():
+    """``--alpha auto`` reaches the config as 'auto', a number as a float, anything else is one line naming --alpha."""
+    from omiga.algos import make_config
+    from omiga.cli.main import build_parser
+    from omiga.cli.options import given
+    from omiga.cli.train import ALGO_PREFIX
+    from omiga.errors import OmigaInputError
+
+    parse = lambda *flags: given(build_parser().parse_args(["train", "--dataset", "x.h5", *flags]), ALGO_PREFIX)
+    assert parse("--alpha", "auto", "--alpha-auto-base", "2") == {"alpha": "auto", "alpha_auto_base": 2.0}
+    assert parse("--alpha", "3") == {"alpha": 3.0}
+    assert make_config("omiga", **parse("--alpha", "auto")).alpha == "auto"
+    with pytest.raises(OmigaInputError, match=r"^--alpha: must be > 0 or 'auto', got 'fast'$"):
+        make_config("omiga", **parse("--alpha", "fast"))
 
 
 @pytest.mark.parametrize("weighting", ["global", "local"])

@@ -84,9 +84,18 @@ class OmigaConfig(MixedTDConfig, LikelihoodPolicyConfig):
     BEHAVIOUR_BEFORE: ClassVar[dict[str, Any]] = {**LikelihoodPolicyConfig.BEHAVIOUR_BEFORE, "mixer_input": "state",
                                                   "mixer_shared_hidden": False}
 
-    alpha: PositiveFloat = 10.0
-    """Regularisation temperature; the paper uses 10, and 1 on HalfCheetah-medium (which applies by itself there:
-    ``PAPER_SETTINGS`` in :mod:`omiga.datasets.registry`)."""
+    alpha: PositiveFloat | Literal["auto"] = 10.0
+    """Regularisation temperature, > 0: the paper uses 10, and 1 on HalfCheetah-medium (which applies by itself there:
+    ``PAPER_SETTINGS`` in :mod:`omiga.datasets.registry`). Or 'auto': chosen from the data, never from returns, as
+    alpha = alpha_auto_base x sigma_r, sigma_r the std of the data's per-step team reward (estimated from the
+    minibatches, kept in the learner state, logged as the metric ``alpha``). alpha weighs a penalty paid per step
+    against the rewards paid per step, so this is alpha in the rewards' own unit: rewards x c give alpha x c and the
+    same policy weights (docs/algorithms/omiga.md, "Choosing alpha from the data")."""
+    alpha_auto_base: PositiveFloat = 3.0
+    """alpha_0 of alpha 'auto' (unused otherwise), > 0: the temperature in units of the data's reward std. 3 because
+    the registered MaMuJoCo and SMAX datasets have reward stds between about 0.6 and 1.4, where fixed alphas of 2 to
+    3 did best on the datasets with room above their data (halfcheetah-6x1-medium-replay-lite, hopper with half its
+    actions random), 1 and below fell behind or diverged, and halfcheetah-6x1-medium-lite was level from 2 to 50."""
     v_lr: UnitInterval = 5e-4
     """Adam learning rate of V_i."""
     weighting: Literal["global", "none", "local"] = "global"

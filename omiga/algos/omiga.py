@@ -20,6 +20,11 @@ fitted a tanh-Gaussian, which fails on data with many actions at exactly +-1: do
 The mixer reads the raw global state (``mixer_input``; the authors' code fed it the agents' views concatenated,
 through one hidden layer shared by w and b: ``mixer_input="views"``, ``mixer_shared_hidden``). What each of the
 authors' choices changes on data with headroom: docs/algorithms/omiga.md.
+With ``alpha="auto"`` the temperature is set in the rewards' own unit (eq. :func:`auto_temperature`):
+       alpha = alpha_0 sigma_r,   sigma_r^2 = the mean over the updates so far of each batch's reward variance
+   (an estimate of the data's per-step reward variance, kept in :class:`OmigaAutoState`): alpha weighs a per-step
+   penalty against per-step rewards, so rewards x c give alpha x c, and Q_i - V_i x c the same weights
+   (docs/algorithms/omiga.md, "Choosing alpha from the data").
 Targets for Q, V and the mixer follow by Polyak averaging (tau). Ablations (``weighting``):
 ``"global"`` (OMIGA), ``"none"`` (``omiga-w/o-w``: w = 1 in the V objective and the policy weight; the
 mixer still decomposes Q_tot for the TD loss) and ``"local"`` (``omiga-local-w``: w_i from o_i only).
@@ -49,8 +54,15 @@ class OmigaState(struct.PyTreeNode):
     step: jnp.ndarray
 
 
+class OmigaAutoState(OmigaState):
+    """The state of ``alpha="auto"``: :class:`OmigaState` plus the running reward variance that sets alpha (a
+    fixed-alpha state keeps its old layout, so its checkpoints load as before)."""
+
+    reward_var: jnp.ndarray  # mean of the batches' reward variances over the updates so far
+
+
 # ----------------------------------------------------------------------------------------- equations
-def v_objective(w: jnp.ndarray, q: jnp.ndarray, v: jnp.ndarray, alpha: float) -> jnp.ndarray:
+def v_objective(w: jnp.ndarray, q: jnp.ndarray, v: jnp.ndarray, alpha: float | jnp.ndarray) -> jnp.ndarray:
     """L_V = mean[ exp(w (Q - V) / alpha) + w V / alpha ] in a numerically stable form.
 
     z = clip(w (Q - V) / alpha, -10, 10) and m = max(max z, -1) (held fixed); the loss is scaled by
@@ -62,12 +74,26 @@ def v_objective(w: jnp.ndarray, q: jnp.ndarray, v: jnp.ndarray, alpha: float) ->
     return jnp.mean(jnp.exp(z - m) + jnp.exp(-m) * w * v / alpha)
 
 
+def auto_temperature(reward: jnp.ndarray, reward_var: jnp.ndarray, step: jnp.ndarray,
+                     base: float) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """alpha 'auto': (alpha, new running variance) from this batch's team rewards [B].
+
+        s_t = s_{t-1} + (var(r_batch) - s_{t-1}) / t,   alpha = base sqrt(s_t)
+
+    t = step + 1 is the update's number, so s_t is the mean of the t batches' variances: it converges to the data's
+    per-step reward variance (x (B - 1) / B), which does not change while an offline run trains, so nothing is
+    forgotten. Rewards x c give alpha x c exactly. Rewards that never vary give the float32 floor, the sharpest alpha.
+    """
+    reward_var = reward_var + (jnp.var(reward) - reward_var) / (step + 1).astype(jnp.float32)
+    return base * jnp.sqrt(jnp.maximum(reward_var, jnp.finfo(jnp.float32).tiny)), reward_var
+
+
 def td_target(reward: jnp.ndarray, terminal: jnp.ndarray, gamma: float, next_v_tot: jnp.ndarray) -> jnp.ndarray:
     """y = r + gamma (1 - terminal) V_tot'(o')."""
     return reward + gamma * (1.0 - terminal) * next_v_tot
 
 
-def policy_weights(w: jnp.ndarray, q: jnp.ndarray, v: jnp.ndarray, alpha: float) -> jnp.ndarray:
+def policy_weights(w: jnp.ndarray, q: jnp.ndarray, v: jnp.ndarray, alpha: float | jnp.ndarray) -> jnp.ndarray:
     """exp(clip(w_i (Q_i - V_i) / alpha, -10, 10)), held fixed in the policy loss -> [B, N]."""
     return jax.lax.stop_gradient(jnp.exp(jnp.clip(w * (q - v) / alpha, -EXPONENT_CLIP, EXPONENT_CLIP)))
 
@@ -111,7 +137,10 @@ class Omiga(LikelihoodPolicyLearner):
         opt = {"critic": self.critic_opt.init({"q": params["q"], "mixer": params["mixer"]}),
                "v": self.v_opt.init(params["v"]), "policy": self.policy_opt.init(params["policy"])}
         target = {name: params[name] for name in ("q", "mixer", "v")}
-        return OmigaState(params=params, target=target, opt=opt, step=jnp.zeros((), jnp.int32))
+        fields = {"params": params, "target": target, "opt": opt, "step": jnp.zeros((), jnp.int32)}
+        if self.config.alpha == "auto":
+            return OmigaAutoState(**fields, reward_var=jnp.zeros((), jnp.float32))
+        return OmigaState(**fields)
 
     def _regularisation_weight(self, w: jnp.ndarray) -> jnp.ndarray:
         return jnp.ones_like(w) if self.config.weighting == "none" else w
@@ -128,6 +157,10 @@ class Omiga(LikelihoodPolicyLearner):
         next_w, next_b = self.mixer.apply(target["mixer"], batch.next_state, batch.next_obs)
         next_v_tot = mix(next_w, self.v_net.apply(target["v"], batch.next_obs), next_b)
         y = td_target(batch.reward, batch.terminal, c.gamma, next_v_tot)
+        alpha, auto = c.alpha, {}
+        if c.alpha == "auto":
+            alpha, reward_var = auto_temperature(batch.reward, state.reward_var, state.step, c.alpha_auto_base)
+            auto = {"reward_var": reward_var}
 
         def critic_loss(critic: dict[str, Params]) -> tuple[jnp.ndarray, jnp.ndarray]:
             w, b = self.mixer.apply(critic["mixer"], batch.state, batch.obs)
@@ -136,12 +169,12 @@ class Omiga(LikelihoodPolicyLearner):
 
         def value_loss(v_params: Params) -> tuple[jnp.ndarray, jnp.ndarray]:
             v = self.v_net.apply(v_params, batch.obs)
-            return v_objective(w_reg, q_target, v, c.alpha), v
+            return v_objective(w_reg, q_target, v, alpha), v
 
         critic = {"q": params["q"], "mixer": params["mixer"]}
         (q_loss, q_tot), critic_grads = jax.value_and_grad(critic_loss, has_aux=True)(critic)
         (v_loss, v), v_grads = jax.value_and_grad(value_loss, has_aux=True)(params["v"])
-        weights = policy_weights(w_reg, q_target, v, c.alpha)
+        weights = policy_weights(w_reg, q_target, v, alpha)
 
         def policy_loss(policy: Params) -> jnp.ndarray:
             out = self.actor.apply(policy, batch.obs)
@@ -160,6 +193,9 @@ class Omiga(LikelihoodPolicyLearner):
                    "v_mean": jnp.mean(v), "w_mean": jnp.mean(w_target), "weight_mean": jnp.mean(weights),
                    "weight_max": jnp.max(weights), "critic_grad_norm": critic_norm, "v_grad_norm": v_norm,
                    "policy_grad_norm": policy_norm}
-        new_state = OmigaState(params=new_params, target=new_target,
-                               opt={"critic": critic_opt, "v": v_opt, "policy": policy_opt}, step=state.step + 1)
+        if auto:   # only 'auto' logs alpha: a fixed-alpha run's metrics keep their columns
+            metrics["alpha"] = alpha
+        new_state = state.replace(params=new_params, target=new_target,
+                                  opt={"critic": critic_opt, "v": v_opt, "policy": policy_opt}, step=state.step + 1,
+                                  **auto)
         return new_state, metrics

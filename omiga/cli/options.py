@@ -33,8 +33,20 @@ def _syntax(annotation: Any) -> Callable[[str], Any]:
         annotation = typing.get_args(annotation)[0]
     origin = typing.get_origin(annotation)
     if origin in (typing.Union, types.UnionType):
-        inner = _syntax(next(a for a in typing.get_args(annotation) if a is not type(None)))
-        return lambda text: None if text.lower() == "none" else inner(text)
+        options = typing.get_args(annotation)
+        parsers = [_syntax(a) for a in options if a is not type(None)]
+
+        def parse_union(text: str) -> Any:
+            """The first option whose syntax reads the text (a number before a word: alpha 10 or 'auto')."""
+            if type(None) in options and text.lower() == "none":
+                return None
+            for parser in parsers[:-1]:
+                try:
+                    return parser(text)
+                except argparse.ArgumentTypeError:
+                    pass
+            return parsers[-1](text)
+        return parse_union
     if origin is tuple:
         element = _syntax(typing.get_args(annotation)[0])
         return lambda text: tuple(element(x.strip()) for x in text.split(",") if x.strip())
