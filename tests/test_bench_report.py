@@ -607,15 +607,16 @@ def test_omiga_and_bc_are_tested_against_the_behaviour_policys_noise_free_return
     not the entry's (the dataset was rebuilt since), or an entry without the field, shows ``-``."""
     import scipy.stats
 
-    records = [make_record("table1-mujoco", d, a, s) for d in ("hopper-3x1-medium-lite", "ant-2x4-medium-lite")
+    records = [make_record("table1-mujoco", d, a, s) for d in ("hopper-3x1-medium-lite", "ant-2x4-medium-lite",
+                                                                "hopper-3x1-expert-lite")
                for a in ("bc", "omiga") for s in SEEDS]
-    records += [{**make_record("table1-mujoco", "hopper-3x1-expert-lite", a, s), "dataset_checksum": "1" * 64}
-                for a in ("bc", "omiga") for s in SEEDS]
+    checksum = {r["dataset"]: r["dataset_checksum"] for r in records}
     policies = [{"policy": f"hopper-3x1/{q}.policy.msgpack", "episodes": 32, "seed": 0, "mean": mean, "std": 5.0}
                 for q, mean in (("a", 300.0), ("b", 700.0))]
-    registry = {"datasets": {"hopper-3x1-medium-lite": {"checksum": "0" * 64, "behaviour_policies": policies},
-                             "hopper-3x1-expert-lite": {"checksum": "0" * 64, "behaviour_policies": policies},
-                             "ant-2x4-medium-lite": {"checksum": "0" * 64}}}
+    registry = {"datasets": {"hopper-3x1-medium-lite": {"checksum": checksum["hopper-3x1-medium-lite"],
+                                                        "behaviour_policies": policies},
+                             "hopper-3x1-expert-lite": {"checksum": "1" * 64, "behaviour_policies": policies},
+                             "ant-2x4-medium-lite": {"checksum": checksum["ant-2x4-medium-lite"]}}}
     text = tables.omiga_against_data_and_bc(cells.prepare(records), registry)
     header = table_row(text, "dataset")
     assert header[:4] == ["dataset", "steps", "data", "policy"] and header[-3:] == ["OMIGA vs policy", "OMIGA vs BC", "BC vs policy"]
@@ -631,7 +632,8 @@ def test_omiga_and_bc_are_tested_against_the_behaviour_policys_noise_free_return
         shown = dict(zip(header, table_row(text, dataset)))
         assert [shown[c] for c in ("policy", "OMIGA vs policy", "BC vs policy")] == ["-", "-", "-"]
         assert shown["OMIGA vs data"].startswith(("above", "below", "level"))
-    one = {"datasets": {"hopper-3x1-medium-lite": {"checksum": "0" * 64, "behaviour_policies": policies[:1]}}}
+    one = {"datasets": {"hopper-3x1-medium-lite": {"checksum": checksum["hopper-3x1-medium-lite"],
+                                                   "behaviour_policies": policies[:1]}}}
     assert table_row(tables.omiga_against_data_and_bc(cells.prepare(records), one), "hopper-3x1-medium-lite")[3] == "300.0"
 
 
