@@ -9,6 +9,7 @@ docs/smax.md (never typed by hand): the speed benchmarks' JSON here, the authors
 from __future__ import annotations
 
 import argparse
+import csv
 import importlib.util
 import json
 import re
@@ -50,8 +51,31 @@ def blocks() -> dict[Path, dict[str, str]]:
         table = suite_table(RECORDS, suites, smax)
         if table is not None:
             out.setdefault(target, {})[block] = table
+    out.setdefault(SMAX_DOC, {})["smax_levels"] = smax_levels_table(HERE.parent / "omiga" / "registry" / "checkpoints")
     out.setdefault(OMIGA_DOC, {})["authors_comparison"] = _authors_comparison().table(HERE.parent / "results" / "authors-comparison").rstrip("\n")
     return out
+
+
+def smax_levels_table(checkpoints: Path) -> str:
+    """Per SMAX map, from its ``selection.json`` and ``training.csv`` (scripts/behaviour/make_smax_registry.py):
+    the behaviour run, how long it trained, the best policy evaluated and the policy chosen per quality level,
+    or that the level was not reached."""
+    lines = ["| map | behaviour run (trainer) | env steps trained | policies evaluated | best policy: return (win rate) "
+             "| good | medium | poor |", "|---|---|---:|---:|---|---|---|---|"]
+    for folder in sorted(checkpoints.glob("smax-*")):
+        selection = json.loads((folder / "selection.json").read_text())
+        with (folder / "training.csv").open() as f:
+            trained = int(list(csv.DictReader(f))[-1]["env_steps"])
+        best = max(selection["policies"], key=lambda r: r["return_mean"])
+        levels = [f"{row['return_mean']:.1f} (step {row['step']:,})" if (row := selection["chosen"].get(q)) else "not reached"
+                  for q in ("good", "medium", "poor")]
+        run = f"{selection['run']} ({selection['trainer']}{', rescored' if selection.get('rescored') else ''})"
+        lines.append(f"| {folder.name} | {run} | {trained:,} | {len(selection['policies'])} | "
+                     f"{best['return_mean']:.1f} ({100 * best['win_rate']:.0f}%) | " + " | ".join(levels) + " |")
+    return ("Returns on SMAC's reward of sampled-action rollouts, "
+            f"{selection['select_episodes']} episodes per policy; a level's bin: poor < 10, medium 10 to 15, good >= 15. "
+            "*rescored*: the committed policies of an earlier run selected again under SMAC's reward (that run's "
+            "training.csv holds returns on the reward it trained with).\n\n" + "\n".join(lines))
 
 
 def _authors_comparison():

@@ -24,6 +24,7 @@ import argparse
 import json
 import shutil
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -52,9 +53,9 @@ SIZES = {"full": 1000, "lite": 100}
 SEEDS = {"good": 1, "medium": 2, "poor": 3}
 
 
-def evaluate_policies(map_name: str, run: Path, episodes: int) -> list[dict]:
+def evaluate_policies(map_name: str, paths: list[Path], episodes: int) -> list[dict]:
     rows = []
-    for path in sorted((run / "policies").glob("step_*.policy.msgpack")):
+    for path in paths:
         policy = load_smax_policy(path)
         data = smax_rollout(map_name, policy, episodes, seed=9)
         won = data.metadata.extra["episode_won"]
@@ -120,34 +121,55 @@ def remove_stale(registry: dict, task: str, kept: list[str], target_dir: Path, q
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("task", help="smax-<map>")
-    ap.add_argument("--run", type=Path, required=True, help="the behaviour run folder (omiga behaviour train --out)")
+    origin = ap.add_mutually_exclusive_group(required=True)
+    origin.add_argument("--run", type=Path, help="the behaviour run folder (omiga behaviour train --out) to select from")
+    origin.add_argument("--rescore", action="store_true",
+                        help="select again among the map's committed policy files (after a change of the reward), "
+                             "keeping the record of the run they came from")
     ap.add_argument("--select-episodes", type=int, default=64, help="episodes per policy for the selection (>= 1)")
     ap.add_argument("--random-episodes", type=int, default=200, help="episodes of the random-policy reference (>= 1)")
     args = ap.parse_args()
     task, map_name = args.task, smax_map_of(args.task)
     smax_map = MAPS[map_name]
-    run = args.run
     means = PAPER_MEANS[smax_map.smac_map]
-    print(f"{task}: evaluating the policies of {run.name}", flush=True)
-    rows = evaluate_policies(map_name, run, args.select_episodes)
-    chosen = choose(rows, means)
     target_dir = reg.CHECKPOINT_ROOT / task
     target_dir.mkdir(parents=True, exist_ok=True)
+    scratch = Path(tempfile.mkdtemp(prefix="smax-policies-"))
+    if args.rescore:   # the committed files are overwritten below: select among copies
+        for path in target_dir.glob("*.policy.msgpack"):
+            shutil.copyfile(path, scratch / path.name)
+        paths = sorted(scratch.glob("*.policy.msgpack"))
+        print(f"{task}: evaluating its committed policies {', '.join(p.name for p in paths)}", flush=True)
+    else:
+        paths = sorted((args.run / "policies").glob("step_*.policy.msgpack"))
+        print(f"{task}: evaluating the policies of {args.run.name}", flush=True)
+    rows = evaluate_policies(map_name, paths, args.select_episodes)
+    chosen = choose(rows, means)
+    source = {row["file"]: path for row, path in zip(rows, paths)}
     for quality, row in chosen.items():
         if row is not None:
-            shutil.copyfile(run / "policies" / row["file"], target_dir / f"{quality}.policy.msgpack")
-    trained = load_msgpack(run / "checkpoint.msgpack")
-    config = json.loads(trained["config"])
-    trainer = trainer_of(config)
-    selection = {"task": task, "run": run.name, "trainer": trainer, "config": config,
-                 "resumes": [json.loads(line) for line in (run / "resumes.jsonl").read_text().splitlines()]
-                 if (run / "resumes.jsonl").exists() else [], "select_episodes": args.select_episodes,
-                 "bins": {q: list(b) for q, b in BINS.items()}, "paper_means": means, "policies": rows,
-                 "chosen": chosen, "unreached": [q for q, row in chosen.items() if row is None]}
+            shutil.copyfile(source[row["file"]], target_dir / f"{quality}.policy.msgpack")
+    shutil.rmtree(scratch)
+    common = {"select_episodes": args.select_episodes, "bins": {q: list(b) for q, b in BINS.items()},
+              "paper_means": means, "policies": rows, "chosen": chosen,
+              "unreached": [q for q, row in chosen.items() if row is None]}
+    if args.rescore:   # the run's record stays; its training curve stays on the reward it was trained with
+        selection = {**json.loads((target_dir / "selection.json").read_text()), **common,
+                     "rescored": "the committed policies selected again under SMAC's reward; training.csv holds "
+                                 "the run's returns on the reward it trained with"}
+        trainer = selection["trainer"]
+    else:
+        config = json.loads(load_msgpack(args.run / "checkpoint.msgpack")["config"])
+        trainer = trainer_of(config)
+        resumes = args.run / "resumes.jsonl"
+        selection = {"task": task, "run": args.run.name, "trainer": trainer, "config": config,
+                     "resumes": [json.loads(line) for line in resumes.read_text().splitlines()] if resumes.exists() else [],
+                     **common}
+        shutil.copyfile(args.run / "progress.csv", target_dir / "training.csv")
+        training_curve(task, target_dir / "training.csv", chosen, REPO / "docs" / "datasets" / f"{task}_training.png",
+                       trainer.upper())
     write_atomic(target_dir / "selection.json", (json.dumps(selection, indent=1) + "\n").encode())
-    shutil.copyfile(run / "progress.csv", target_dir / "training.csv")
-    training_curve(task, target_dir / "training.csv", chosen, REPO / "docs" / "datasets" / f"{task}_training.png",
-                   trainer.upper())
+    run_name = selection["run"]
 
     registry = json.loads(reg.REGISTRY_FILE.read_text())
     spec = smax_spec(map_name)
@@ -170,7 +192,7 @@ def main() -> None:
             steps = [chosen[q]["step"] for q in quality.split("-")]
             entry = {"task": task, "quality": quality, "size": size, "recipe": recipe, "checksum": None,
                      "source": f"{trainer} behaviour policies of {task} (omiga scripts/behaviour)",
-                     "behaviour": {"trainer": trainer, "env_steps": " + ".join(map(str, steps)), "runs": [run.name],
+                     "behaviour": {"trainer": trainer, "env_steps": " + ".join(map(str, steps)), "runs": [run_name],
                                    "policies": [f"{task}/{q}.policy.msgpack" for q in quality.split("-")]},
                      "target_return": means.get(quality), "card": f"docs/datasets/{name}.md"}
             registry["datasets"][name] = entry
