@@ -63,7 +63,7 @@ def _bench(suite: Path, runs: Path, records: Path, *extra: str, env: dict[str, s
 
 def test_named_suites_build_every_protocol():
     suites = named_suites()
-    assert {"table1-mujoco", "table1-smac", "mixed-smac", "ablation-w", "alpha", "precision", "precision-depth", "policy", "baselines", "smoke"} <= set(suites)
+    assert {"table1-mujoco", "table1-smac", "mixed-smac", "ablation-w", "alpha", "alpha-auto", "precision", "precision-depth", "policy", "baselines", "smoke"} <= set(suites)
     for suite in suites.values():
         for protocol in suite.groups:
             assert protocol in PROTOCOLS
@@ -82,6 +82,26 @@ def test_named_suites_build_every_protocol():
     assert sorted({dict(c.overrides)["alpha"] for c in alpha}) == [0.5, 1.0, 2.0, 10.0, 50.0]
     assert {c.dataset for c in suites["table1-smac"].cells("reduced")} >= {
         "smax-6h_vs_8z-good-lite", "smax-6h_vs_8z-medium-lite", "smax-6h_vs_8z-poor-lite"}
+
+
+def test_alpha_auto_suite_compares_auto_with_fixed_alphas_and_the_papers_settings():
+    """Issue 59's suite: alpha 'auto' and fixed 1, 3, 10 on the six full medium and medium-replay MaMuJoCo datasets,
+    the two headroom datasets and two SMAX datasets, 200k steps x 3 seeds; the paper's settings are among those
+    cells (10; 1 on HalfCheetah-medium) but on 6h_vs_8z-poor, where its alpha 2 is one more cell; no cell trains
+    another's run folder."""
+    suite = named_suites()["alpha-auto"]
+    cells = suite.cells("reduced")
+    datasets = {f"{t}-{q}" for t in ("ant-2x4", "hopper-3x1", "halfcheetah-6x1") for q in ("medium", "medium-replay")}
+    datasets |= {"hopper-3x1-expert-eps50-lite", "halfcheetah-6x1-expert-eps50-lite", "smax-6h_vs_8z-medium",
+                 "smax-6h_vs_8z-poor"}
+    alphas = {d: {dict(c.overrides)["alpha"] for c in cells if c.dataset == d} for d in datasets}
+    assert {c.dataset for c in cells} == datasets and {c.algo for c in cells} == {"omiga"}
+    assert all(alphas[d] == {"auto", 1.0, 3.0, 10.0} | ({2.0} if d == "smax-6h_vs_8z-poor" else set()) for d in datasets)
+    assert all(c.trained_config()["alpha"] in alphas[c.dataset] for c in
+               dataclasses.replace(suite.groups["reduced"][0], overrides=({},)).cells())   # the paper's settings
+    assert all((c.protocol.steps, len(c.protocol.seeds)) == (200_000, 3) for c in cells)
+    assert len({c.run_key for c in cells}) == len(cells) == 41
+    assert {c.dataset for c in suite.cells("full")} == datasets
 
 
 def test_the_papers_per_dataset_settings_apply_unless_given():

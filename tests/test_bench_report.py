@@ -17,6 +17,7 @@ from helpers import load_script
 from omiga.bench import aggregates, cells, report, speed_tables, statistics, tables
 from omiga.bench.records import load_records, record_path, write_record
 from omiga.bench.suites import trained_config
+from omiga.datasets.registry import load_registry
 from omiga.cli import report as report_cli
 from omiga.cli.options import OneLineParser
 from omiga.errors import OmigaInputError
@@ -56,7 +57,7 @@ def make_record(suite: str, dataset: str, algo: str, seed: int, overrides: dict[
     return {"suite": suite, "protocol": "reduced", "cell": f"{dataset}/{slug}", "label": label, "algo": algo,
             "overrides": overrides, "algo_config": config, "train_config": {"steps": 5000, "eval_episodes": 32, "seeds": list(seeds)},
             "dataset": dataset, "task": task, "quality": quality, "env": "smax" if smax else "mamujoco",
-            "dataset_checksum": "0" * 64, "behaviour_return": {"mean": base * 0.8, "std": 10.0},
+            "dataset_checksum": load_registry()["datasets"][dataset]["checksum"], "behaviour_return": {"mean": base * 0.8, "std": 10.0},
             "behaviour_win_rate": 0.25 if smax else None, "seed": seed, "seeds_in_batch": list(seeds),
             "evaluations": evaluations, "final": evaluations[-1], "iterations_per_s": 100.0, "train_seconds": 50.0,
             "wall_seconds": 60.0, "commit": "abc1234", "device": "cpu (test)", "finished": "2026-01-01T00:00:00+00:00"}
@@ -200,6 +201,14 @@ def test_alpha_and_ablation_sections_only_where_their_records_are(built: tuple[P
     assert alphas == [0.5, 2.0, 10.0]
     scores = [final_return("hopper-3x1-medium-lite", "omiga", s, -100.0) / 10 for s in SEEDS]
     assert lines["hopper-3x1-medium-lite"][0][1:] == pytest.approx((np.mean(scores), np.std(scores, ddof=1)))
+
+
+def test_alpha_auto_cells_are_left_off_the_alpha_axis() -> None:
+    """An alpha 'auto' cell (the alpha-auto suite) is a table column, not a point of the alpha figure."""
+    records = cells.prepare(make_record("alpha-auto", "hopper-3x1-medium-lite", "omiga", s, {"alpha": a})
+                            for s in SEEDS for a in ("auto", 1.0, 3.0))
+    lines, _ = tables.alpha_lines(records)
+    assert [point[0] for point in lines["hopper-3x1-medium-lite"]] == [1.0, 3.0]
 
 
 def test_interval_estimates_are_reproducible_and_centred_on_the_scores(built: tuple[Path, str]) -> None:

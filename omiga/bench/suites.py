@@ -262,6 +262,25 @@ report's test for late drift can find none where ``precision``'s 200k steps cann
 POLICY_OVERRIDES = ({"policy_distribution": "tanh-gaussian"}, {"policy_distribution": "gaussian"})
 ALPHAS = (0.5, 1.0, 2.0, 10.0, 50.0)
 """The alpha suite's grid: around the paper's two settings, 10 (its default) and 1 (on HalfCheetah-medium)."""
+ALPHA_AUTO_DATASETS = (*_datasets(MUJOCO_TASKS, ("medium", "medium-replay"), lite=False),
+                       "hopper-3x1-expert-eps50-lite", "halfcheetah-6x1-expert-eps50-lite",
+                       "smax-6h_vs_8z-medium", "smax-6h_vs_8z-poor")
+"""The ``alpha-auto`` suite's datasets: the six full medium and medium-replay MaMuJoCo datasets, the two headroom
+datasets (an expert's actions, each replaced by a uniform one with probability 0.5: far more room above the data
+than the medium ones) and two SMAX datasets."""
+ALPHA_AUTO_OVERRIDES = ({"alpha": "auto"}, {"alpha": 1.0}, {"alpha": 3.0}, {"alpha": 10.0})
+"""alpha 'auto' against fixed alphas. The paper's settings are among them (10; 1 on HalfCheetah-medium) except on
+smax-6h_vs_8z-poor, whose paper alpha 2 is a cell of its own (:data:`ALPHA_AUTO_PAPER_ONLY`)."""
+ALPHA_AUTO_PAPER_ONLY = {"smax-6h_vs_8z-poor": ({"alpha": 2.0},)}
+ALPHA_AUTO_REDUCED = Protocol(steps=200_000, seeds=(0, 1, 2), eval_every=20_000, checkpoint_every=10_000)
+"""``alpha-auto``'s reduced protocol (issue 59): 200k steps x 3 seeds, long enough for OMIGA on the Hopper and Ant
+datasets to level off (``precision``'s protocol, whose report tests for late drift where HalfCheetah still rises)."""
+
+
+def _alpha_auto_groups(protocol: Protocol) -> tuple[Group, ...]:
+    return (Group(("omiga",), ALPHA_AUTO_DATASETS, protocol, overrides=ALPHA_AUTO_OVERRIDES),
+            *(Group(("omiga",), (dataset,), protocol, overrides=overrides)
+              for dataset, overrides in ALPHA_AUTO_PAPER_ONLY.items()))
 
 
 def named_suites() -> dict[str, Suite]:
@@ -294,6 +313,13 @@ def named_suites() -> dict[str, Suite]:
             "reduced": (Group(("omiga",), _datasets(("halfcheetah-6x1",), ("medium", "medium-replay"), lite=True),
                               medium_50k, overrides=tuple({"alpha": a} for a in ALPHAS)),)},
             "medium and medium-replay lite datasets only, 50k steps instead of 1e6, 3 seeds instead of 5"),
+        Suite("alpha-auto", "OMIGA's alpha 'auto' (from the data's reward scale) against fixed alphas 1, 3 and 10 and "
+                            "the paper's settings, on the medium and medium-replay MaMuJoCo datasets, the headroom "
+                            "datasets and two SMAX datasets", {
+            "full": _alpha_auto_groups(FULL),
+            "reduced": _alpha_auto_groups(ALPHA_AUTO_REDUCED)},
+            "200k steps instead of 1e6, 3 seeds instead of 5, evaluated every 20k: 41 cells, about 40 core-hours at "
+            "the bfloat16 rate precision measured on an AMX core, so the fixed alphas train on the full datasets too"),
         Suite("precision", "float32 vs bfloat16 matmuls (float32 accumulation): OMIGA on 3 tasks x 2 qualities", {
             "full": (Group(("omiga",), _datasets(MUJOCO_TASKS, ("medium", "medium-replay"), lite=False), FULL,
                            overrides=DTYPE_OVERRIDES),),

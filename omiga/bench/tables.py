@@ -245,7 +245,7 @@ def alpha_lines(records: list[Record]) -> tuple[dict[str, list[tuple[float, floa
     named by its dataset, plus its configuration where several configurations vary alpha."""
     varied: dict[tuple[str, str], dict[float, list[Record]]] = defaultdict(lambda: defaultdict(list))
     for r in records:
-        if "alpha" in r["overrides"]:
+        if isinstance(r["overrides"].get("alpha"), (int, float)):   # 'auto' has no place on the alpha axis
             config = " ".join([r["algo"], *(f"{k}={v}" for k, v in r["overrides"].items() if k != "alpha")])
             varied[r["dataset"], config][float(r["overrides"]["alpha"])].append(r)
     varied = {line: cells for line, cells in varied.items() if len(cells) > 1}
