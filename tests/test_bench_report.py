@@ -17,9 +17,9 @@ from helpers import load_script
 from omiga.bench import aggregates, cells, report, speed_tables, statistics, tables
 from omiga.bench.records import load_records, record_path, write_record
 from omiga.bench.suites import trained_config
-from omiga.datasets.registry import load_registry
 from omiga.cli import report as report_cli
 from omiga.cli.options import OneLineParser
+from omiga.datasets.registry import load_registry
 from omiga.errors import OmigaInputError
 
 REPO = Path(__file__).resolve().parents[1]
