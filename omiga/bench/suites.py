@@ -232,12 +232,14 @@ def _registry_datasets(prefix: str, qualities: Iterable[str], lite: bool) -> tup
 
 
 def _smax_suite(name: str, description: str, qualities: tuple[str, ...], algos: tuple[str, ...]) -> Suite:
-    full_sets, lite_sets = _registry_datasets("smax-", qualities, False), _registry_datasets("smax-", qualities, True)
+    """A SMAX suite on the registry's full datasets (1000 episodes, the paper's size) in both protocols: a
+    training step costs the same on a lite dataset, and the full one is the data the paper's numbers are of."""
+    full_sets = _registry_datasets("smax-", qualities, False)
     algos = _registered(algos)
     return Suite(name, description, {
         "full": (Group(algos, full_sets, FULL),),
-        "reduced": (Group(algos, lite_sets, Protocol(steps=10_000, seeds=(0, 1, 2), eval_every=5000, checkpoint_every=5000)),)},
-        "lite datasets (100 episodes instead of 1000), 10k steps instead of 1e6, 3 seeds instead of 5")
+        "reduced": (Group(algos, full_sets, Protocol(steps=10_000, seeds=(0, 1, 2), eval_every=5000, checkpoint_every=5000)),)},
+        "10k steps instead of 1e6, 3 seeds instead of 5")
 
 
 BASELINE_DATASETS = {
