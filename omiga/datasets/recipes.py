@@ -8,6 +8,9 @@ A recipe is a small JSON object (stored in ``omiga/registry/datasets.json``):
     With ``"random_action_prob": p`` (D4RL's noisy style: a per-step mixture of a good policy and uniform random
     actions), each agent at each step takes P's noise-free mean action, replaced with probability p by a uniform
     random action in [-1, 1].
+    With ``"noise": {"kind": "ou", "theta": th, "sigma": sg}`` (noise correlated in time), each agent plays P's
+    noise-free mean action plus Ornstein-Uhlenbeck noise (:class:`OUNoise`: th in (0, 1], sg in (0, 2], both
+    required, checked when the recipe is read), clipped to [-1, 1]; the noise restarts at 0 with every episode.
 ``{"kind": "replay", "policies": [{"policy": P_j, "fraction": f_j}, ...], "transitions": T, "seed": s[, "episode_order": o]}``
     medium-replay: policy j contributes ``round(f_j * T)`` transitions (rollout seed ``s + 1000 j``), in
     training order; ``f_j`` is the share of the training steps that policy j's stretch of training collected.
@@ -38,10 +41,12 @@ from __future__ import annotations
 import time
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, Callable
+from typing import Annotated, Any, Callable
 
+import annotated_types as at
 import numpy as np
 
+from omiga.config import UnitInterval, config_class
 from omiga.data.format import DatasetMetadata, MultiAgentDataset, concatenate
 from omiga.errors import OmigaInputError
 
@@ -49,15 +54,61 @@ DEFAULT_ROLLOUT_ENVS = 16
 SMAX_CHUNK_BYTES = 256 * 2**20
 
 
+@config_class
+class OUNoise:
+    """Ornstein-Uhlenbeck action noise (a recipe's ``"noise": {"kind": "ou", "theta": ..., "sigma": ...}``): one
+    process per environment copy, agent and action entry, at 0 when the copy's episode starts and advanced before
+    every step, ``x <- (1 - theta) x + sigma eps`` with ``eps ~ N(0, 1)`` (DDPG's exploration noise, dt = 1). Its
+    autocorrelation at lag k is ``(1 - theta) ** k`` and its stationary std ``sigma / sqrt(theta (2 - theta))``."""
+
+    theta: UnitInterval = 0.15
+    """Pull towards 0 per step: 1 draws fresh noise every step; a small theta lets the noise drift for about
+    1 / theta steps."""
+    sigma: Annotated[float, at.Interval(gt=0, le=2)] = 0.2
+    """Std of each step's innovation, in action units; above 2, the width of the action box, one step alone
+    saturates the clip."""
+
+    @property
+    def stationary_std(self) -> float:
+        return self.sigma / float(np.sqrt(self.theta * (2.0 - self.theta)))
+
+    def advance(self, x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """The noise one step on from ``x``."""
+        return (1.0 - self.theta) * x + self.sigma * rng.standard_normal(x.shape)
+
+
+NOISE_KINDS = ("ou",)
+
+
+def action_noise(spec: Any) -> OUNoise | None:
+    """A recipe's ``noise`` value as the noise it describes (None: no noise option), checked: a known kind and
+    exactly its parameters, each in its range (one line naming the recipe field otherwise)."""
+    if spec is None:
+        return None
+    if not isinstance(spec, dict) or spec.get("kind") not in NOISE_KINDS:
+        raise OmigaInputError("recipe noise", f"must be a mapping with kind one of {', '.join(NOISE_KINDS)}, got {spec!r}")
+    params = {k: v for k, v in spec.items() if k != "kind"}
+    if set(params) != {"theta", "sigma"}:
+        raise OmigaInputError("recipe noise", f"kind 'ou' takes exactly theta and sigma, got {', '.join(sorted(params)) or 'none'}")
+    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in params.values()):
+        raise OmigaInputError("recipe noise", f"theta and sigma must be numbers, got {params}")
+    try:
+        return OUNoise(**params)
+    except OmigaInputError as error:   # named by its recipe field, not by the CLI flag config errors name
+        raise OmigaInputError(f"recipe noise.{error.where.removeprefix('--')}", error.problem) from None
+
+
 def rollout(task: str, policy, transitions: int, seed: int, num_envs: int = DEFAULT_ROLLOUT_ENVS,
             quality: str = "", source: str = "", extra: dict[str, Any] | None = None,
             progress: Callable[[int], None] | None = None, episodes: int | None = None,
-            episode_order: str = "finish", random_action_prob: float | None = None) -> MultiAgentDataset:
+            episode_order: str = "finish", random_action_prob: float | None = None,
+            noise: OUNoise | None = None) -> MultiAgentDataset:
     """Roll ``policy`` (a :class:`omiga.behaviour.common.Policy`, or None for uniform random actions) out
     on ``task`` until at least ``transitions`` transitions of finished episodes are collected (or, with
     ``episodes``, until that many episodes are finished, whichever comes first), in ``episode_order``.
     ``random_action_prob`` p: the policy's mean action, each agent's replaced with probability p by a uniform
-    random one (None: sampled from the stochastic policy)."""
+    random one (None: sampled from the stochastic policy). ``noise``: the policy's mean action plus that noise,
+    restarted with every episode of a copy."""
     from omiga.behaviour.common import clean_obs, obs_pad_mask, parse_task
     from omiga.envs.mamujoco import MaMuJoCoVecEnv
 
@@ -65,6 +116,8 @@ def rollout(task: str, policy, transitions: int, seed: int, num_envs: int = DEFA
         raise OmigaInputError("transitions", f"must be > 0, got {transitions}")
     if random_action_prob is not None and (policy is None or not 0.0 <= random_action_prob <= 1.0):
         raise OmigaInputError("random_action_prob", f"needs a policy and a probability in [0, 1], got {random_action_prob}")
+    if noise is not None and (policy is None or random_action_prob is not None):
+        raise OmigaInputError("noise", "needs a policy, and no random_action_prob (each replaces the sampled action)")
     if episode_order not in ("finish", "round-robin"):
         raise OmigaInputError("episode_order", f"must be 'finish' or 'round-robin', got '{episode_order}'")
     scenario, conf = parse_task(task)
@@ -79,6 +132,7 @@ def rollout(task: str, policy, transitions: int, seed: int, num_envs: int = DEFA
     rng = np.random.default_rng(seed)
     obs, state, _ = env.reset(seed=seed)
     obs = clean_obs(obs, pad)
+    drift = np.zeros((E, N, A))   # the noise option's state, per copy, agent and action entry
     cur: list[dict[str, list]] = [{k: [] for k in ("state", "obs", "actions", "reward")} for _ in range(E)]
     done_eps: list[dict[str, Any]] = []
     per_copy: list[list[dict[str, Any]]] = [[] for _ in range(E)]  # round-robin: each copy's episodes in order
@@ -104,6 +158,9 @@ def rollout(task: str, policy, transitions: int, seed: int, num_envs: int = DEFA
             elif random_action_prob is not None:
                 replace = rng.random((E, N, 1)) < random_action_prob
                 a = np.where(replace, rng.uniform(-1.0, 1.0, (E, N, A)), policy.mean_and_std(obs)[0])
+            elif noise is not None:
+                drift = noise.advance(drift, rng)
+                a = policy.mean_and_std(obs)[0] + drift
             else:
                 a = policy.sample(obs, rng)
             a = np.where(act_mask, np.clip(a, -1.0, 1.0), 0.0).astype(np.float32)
@@ -112,6 +169,7 @@ def rollout(task: str, policy, transitions: int, seed: int, num_envs: int = DEFA
                 c = cur[e]
                 c["state"].append(state[e]); c["obs"].append(obs[e]); c["actions"].append(a[e]); c["reward"].append(res.reward[e])
                 if res.terminal[e] or res.truncated[e]:
+                    drift[e] = 0.0   # the copy's next episode starts with fresh noise
                     episode = {"state": np.stack(c["state"]), "obs": np.stack(c["obs"]), "actions": np.stack(c["actions"]),
                                "reward": np.asarray(c["reward"], np.float32), "terminal": bool(res.terminal[e]),
                                "final_state": res.final_state[e].copy(), "final_obs": clean_obs(res.final_obs[e], pad)}
@@ -325,9 +383,10 @@ def run_recipe(task: str, recipe: dict[str, Any], policy_root: Path, quality: st
     if kind == "rollout":
         policy = None if recipe["policy"] is None else load_policy(policy_root / recipe["policy"])
         prob = recipe.get("random_action_prob")
+        noise = action_noise(recipe.get("noise"))
         return rollout(task, policy, int(recipe["transitions"]), int(recipe["seed"]), quality=quality, source=source,
                        extra=extra, progress=progress, episode_order=order,
-                       random_action_prob=None if prob is None else float(prob))
+                       random_action_prob=None if prob is None else float(prob), noise=noise)
     if kind == "replay":
         seed = int(recipe["seed"])
         parts = [rollout(task, load_policy(policy_root / item["policy"]), n, seed + 1000 * j, quality=quality,

@@ -50,6 +50,13 @@ def _load_cached(path: str, _mtime: int) -> dict[str, Any]:
     for name, entry in registry.get("datasets", {}).items():
         if BEHAVIOUR_POLICIES in entry and (problem := behaviour_policies_problem(entry[BEHAVIOUR_POLICIES])):
             raise OmigaInputError(path, f"dataset '{name}': {BEHAVIOUR_POLICIES}: {problem}")
+        if entry.get("recipe", {}).get("kind") == "rollout" and "noise" in entry["recipe"]:
+            from omiga.datasets.recipes import action_noise
+
+            try:   # a bad noise option stops here, naming the file and the dataset, not midway through a build
+                action_noise(entry["recipe"]["noise"])
+            except OmigaInputError as error:
+                raise OmigaInputError(path, f"dataset '{name}': {error}") from None
     return registry
 
 
