@@ -25,6 +25,11 @@ when a rollout holds only a few per copy, and stays for the recipes recorded wit
     categorical (null: uniformly among the available actions); a recurrent (GRU) actor's hidden state starts
     at zeros in every copy and is carried through the episode. The rollout is one jitted ``lax.scan``
     per chunk of copies, so it is deterministic on a platform and takes seconds.
+``{"kind": "polygame-rollout", "policies": [{"policy": S_j | null, "fraction": f_j}, ...], "episodes": K, "noise_std": sigma, "seed": s}``
+    K whole episodes of the diagnostic game (the entry's task, ``polygame-<scenario>``, :mod:`omiga.envs.polygame`),
+    one per environment copy; at every step each copy plays scripted joint strategy S_j with probability f_j, its
+    noise-free action plus Gaussian noise of std sigma, clipped (null: uniform random actions), all drawn from
+    ``numpy.random.default_rng(s)``.
 ``{"kind": "concat", "parts": [name, ...]}``
     the named registry datasets joined episode-wise (medium-expert = medium + expert).
 ``{"kind": "mix", "parts": [a, b], "fraction": 0.5}``
@@ -336,6 +341,62 @@ def smax_rollout(map_name: str, policy, episodes: int, seed: int, quality: str =
         metadata=meta, avail=stack("avail", bool), final_avail=final("final_avail", bool))
 
 
+def polygame_rollout(scenario: str, policies: list[tuple[str | None, float]], episodes: int, seed: int,
+                     noise: float, quality: str = "", source: str = "", extra: dict[str, Any] | None = None,
+                     progress: Callable[[int], None] | None = None) -> MultiAgentDataset:
+    """``episodes`` whole episodes of the diagnostic game's ``scenario`` (:mod:`omiga.envs.polygame`), one per
+    environment copy. At every step each copy draws one of ``policies`` ((strategy or None, fraction) pairs) with
+    the given probabilities: a scripted joint strategy's noise-free action plus Gaussian noise of std ``noise`` on
+    every entry, clipped to [-1, 1], or (None) every agent's action uniform in [-1, 1]. How often each was drawn is
+    kept in ``metadata.extra["strategy_steps"]``."""
+    from omiga.envs.polygame import ENV, PolygameVecEnv, strategy_actions
+
+    if episodes <= 0:
+        raise OmigaInputError("episodes", f"must be > 0, got {episodes}")
+    fractions = np.asarray([f for _, f in policies], np.float64)
+    if not policies or (fractions <= 0).any() or abs(fractions.sum() - 1.0) > 1e-9:
+        raise OmigaInputError("policies", f"need fractions > 0 that sum to 1, got {fractions.tolist()}")
+    if not noise >= 0:
+        raise OmigaInputError("noise", f"must be >= 0, got {noise}")
+    env = PolygameVecEnv(scenario, num_envs=episodes)
+    game, spec, E = env.game, env.spec, episodes
+    planned = np.stack([np.zeros((game.num_agents, game.action_dim)) if name is None else strategy_actions(game, name)
+                        for name, _ in policies])   # [K, N, A]; a uniform policy's row is unused
+    uniform = np.asarray([name is None for name, _ in policies])
+    rng = np.random.default_rng(seed)
+    obs, state, _ = env.reset(seed)
+    rows: dict[str, list[np.ndarray]] = {k: [] for k in ("state", "obs", "actions", "reward")}
+    drawn = np.zeros(len(policies), np.int64)
+    for _ in range(spec.episode_limit):
+        k = rng.choice(len(policies), size=E, p=fractions)
+        gaussian = planned[k] + noise * rng.standard_normal((E, game.num_agents, game.action_dim))
+        random = rng.uniform(-1.0, 1.0, (E, game.num_agents, game.action_dim))
+        actions = np.clip(np.where(uniform[k][:, None, None], random, gaussian), -1.0, 1.0).astype(np.float32)
+        res = env.step(actions)
+        for name, value in (("state", state), ("obs", obs), ("actions", actions), ("reward", res.reward)):
+            rows[name].append(value)
+        drawn += np.bincount(k, minlength=len(policies))
+        obs, state = res.obs, res.state
+    H = spec.episode_limit   # the game's rounds: every copy's episode ended at the last step, as terminal
+    episode_major = {name: np.swapaxes(np.stack(values), 0, 1).reshape(E * H, *values[0].shape[1:])
+                     for name, values in rows.items()}   # [H, E, ...] -> episode after episode
+    terminal = np.zeros(E * H, bool)
+    terminal[H - 1::H] = True
+    counts = {name or "uniform": int(n) for (name, _), n in zip(policies, drawn)}
+    meta = DatasetMetadata(env=ENV, scenario=scenario, agent_conf="", obs_mode="local", agent_obsk=None,
+                           quality=quality, episode_limit=H, source=source,
+                           extra={**(extra or {}), "strategy_steps": counts})
+    if progress is not None:
+        progress(E)
+    return MultiAgentDataset(
+        state=episode_major["state"].astype(np.float32), obs=episode_major["obs"].astype(np.float32),
+        actions=episode_major["actions"], reward=episode_major["reward"].astype(np.float32), terminal=terminal,
+        truncated=np.zeros(E * H, bool), episode_lengths=np.full(E, H, np.int64),
+        final_state=res.final_state.astype(np.float32), final_obs=res.final_obs.astype(np.float32),
+        obs_sizes=np.asarray(spec.obs_sizes, np.int64), action_sizes=np.asarray(spec.action_sizes, np.int64),
+        metadata=meta)
+
+
 def leading_fraction(dataset: MultiAgentDataset, fraction: float) -> MultiAgentDataset:
     """The leading whole episodes of ``dataset`` that first reach ``fraction`` of its transitions."""
     if not 0 < fraction <= 1:
@@ -380,6 +441,12 @@ def run_recipe(task: str, recipe: dict[str, Any], policy_root: Path, quality: st
         policy = None if recipe["policy"] is None else load_smax_policy(policy_root / recipe["policy"])
         return smax_rollout(smax_map_of(task), policy, int(recipe["episodes"]), int(recipe["seed"]), quality=quality,
                             source=source, extra=extra, progress=progress)
+    if kind == "polygame-rollout":
+        from omiga.envs.polygame import scenario_of
+
+        policies = [(item["policy"], float(item["fraction"])) for item in recipe["policies"]]
+        return polygame_rollout(scenario_of(task) or task, policies, int(recipe["episodes"]), int(recipe["seed"]),
+                                float(recipe["noise_std"]), quality=quality, source=source, extra=extra, progress=progress)
     if kind == "rollout":
         policy = None if recipe["policy"] is None else load_policy(policy_root / recipe["policy"])
         prob = recipe.get("random_action_prob")

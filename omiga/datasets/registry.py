@@ -76,9 +76,12 @@ def dataset_path(name: str) -> Path:
 def _task_of(task: str) -> str:
     from omiga.behaviour.common import parse_task, task_key
     from omiga.behaviour.smax_mappo import SMAX_TASK_PREFIX
+    from omiga.envs.polygame import TASK_PREFIX as POLYGAME_PREFIX, scenario_of
 
     if task.startswith(SMAX_TASK_PREFIX):
         return task
+    if (scenario := scenario_of(task)) is not None:   # the diagnostic game, also as a run's metadata names it
+        return POLYGAME_PREFIX + scenario
     return task_key(*parse_task(task))
 
 

@@ -12,6 +12,8 @@ the recipes' own rollout code:
   reset with ``seed + e`` and the copies' episodes are kept round-robin, so short episodes are not favoured.
 * SMAX (``omiga.datasets.recipes.smax_rollout`` with ``greedy``): each agent takes its most probable available
   action; copy j starts from ``fold_in(PRNGKey(seed), j)``. The win rate is recorded too.
+* The diagnostic game (``omiga.datasets.recipes.polygame_rollout``): the "policies" are its scripted joint strategies
+  (``omiga.envs.polygame.STRATEGIES``), played without their Gaussian noise.
 
 A policy that several datasets share (medium and medium-expert, the lite and full sizes) is rolled out once per
 run (by task and policy file). The registry is re-read before every write and written atomically after each
@@ -42,10 +44,15 @@ SEED = 0
 
 def noise_free_rollout(task: str, policy_file: str, episodes: int, seed: int,
                        num_envs: int = DEFAULT_ROLLOUT_ENVS) -> MultiAgentDataset:
-    """``episodes`` episodes of ``policy_file`` (relative to the registry's checkpoint folder) without its noise on
-    ``task`` (the module docstring says how); ``num_envs`` environment copies on MaMuJoCo."""
+    """``episodes`` episodes of ``policy_file`` (relative to the registry's checkpoint folder; the game's: a strategy)
+    without its noise on ``task`` (the module docstring says how); ``num_envs`` environment copies on MaMuJoCo."""
     from omiga.behaviour.smax_mappo import SMAX_TASK_PREFIX
+    from omiga.envs.polygame import TASK_PREFIX as POLYGAME_PREFIX
 
+    if task.startswith(POLYGAME_PREFIX):   # a scripted strategy of the game, not a file
+        from omiga.datasets.recipes import polygame_rollout
+
+        return polygame_rollout(task[len(POLYGAME_PREFIX):], [(policy_file, 1.0)], episodes, seed, noise=0.0)
     path = reg.CHECKPOINT_ROOT / policy_file
     if task.startswith(SMAX_TASK_PREFIX):
         from omiga.behaviour.smax_mappo import load_smax_policy, smax_map_of
