@@ -172,8 +172,9 @@ class CQLMA:
         return q if self.twin else q[None]
 
     def _q_at(self, q_params: Params, obs: jnp.ndarray, actions: jnp.ndarray) -> jnp.ndarray:
-        """Q_i^k(o_i, a_j) for sampled actions [M, B, N, A] at the batch's observations -> [K, M, B, N]."""
-        return self._heads(q_params, jnp.broadcast_to(obs, (*actions.shape[:-1], obs.shape[-1])), actions)
+        """Q_i^k(o_i, a_j) for sampled actions [M, B, N, A] at the batch's observations -> [K, M, B, N] (the
+        observations' part of the first layer computed once for all M actions)."""
+        return self._heads(q_params, obs, actions)
 
     def update(self, state: CQLMAState, batch: Batch, key: jax.Array) -> tuple[CQLMAState, Metrics]:
         if self.spec.discrete:
@@ -200,12 +201,13 @@ class CQLMA:
         proposals, log_density = cql_proposals(
             k_cql, batch.obs, batch.next_obs, c.cql_samples, self.action_mask,
             lambda k, obs: self._policy_samples(params["policy"], k, obs, c.cql_samples))
+        actions = jnp.concatenate([batch.actions[None], proposals])   # the data's and the 3M proposals: one call
 
         def critic_loss(critic: dict[str, Params]):
             w, b = self.mixer.apply(critic["mixer"], batch.state, batch.obs)
-            q_data = self._heads(critic["q"], batch.obs, batch.actions)              # [K, B, N]
+            q = self._q_at(critic["q"], batch.obs, actions)                         # [K, 1 + 3M, B, N]
+            q_data, q_proposals = q[:, 0], q[:, 1:]                                 # [K, B, N], [K, 3M, B, N]
             q_tot = mix(w, q_data, b)                                               # [K, B]
-            q_proposals = self._q_at(critic["q"], batch.obs, proposals)             # [K, 3M, B, N]
             if c.compat == "lineage":  # one head
                 penalty = lineage_penalty(jax.nn.logsumexp(w * q_proposals[0] + b[:, None], axis=0), q_tot[0])
             else:  # every head's every local critic carries alpha

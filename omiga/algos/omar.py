@@ -184,9 +184,10 @@ class Omar:
         return self.actor.apply(policy, obs) * self.action_mask
 
     def _q1_at(self, q_params: Params, obs: jnp.ndarray) -> Callable[[jnp.ndarray], jnp.ndarray]:
-        """actions [S, B, N, A] -> Q_i^1(o_i, a) [S, B, N] at the batch's observations (head 1 alone)."""
+        """actions [S, B, N, A] -> Q_i^1(o_i, a) [S, B, N] at the batch's observations (head 1 alone; the
+        observations' part of its first layer computed once for all S actions)."""
         q1 = twin_head_params(q_params, 0)
-        return lambda actions: self.q1_net.apply(q1, jnp.broadcast_to(obs, (*actions.shape[:-1], obs.shape[-1])), actions)
+        return lambda actions: self.q1_net.apply(q1, obs, actions)
 
     def _next_q(self, target: dict[str, Params], batch: Batch) -> jnp.ndarray:
         """Both target heads at the target actor's next action [2, B, N]; discrete: its expectation under pi'."""
@@ -216,12 +217,12 @@ class Omar:
         proposals, log_density = cql_proposals(
             key, batch.obs, batch.next_obs, c.cql_samples, self.action_mask,
             lambda k, obs: noisy_policy_samples(k, self._mu(policy, obs), c.cql_samples, c.cql_noise, self.action_mask))
-        obs = jnp.broadcast_to(batch.obs, (*proposals.shape[:-1], batch.obs.shape[-1]))
+        actions = jnp.concatenate([batch.actions[None], proposals])   # the data's and the 3M proposals: one call
 
         def continuous_loss(q_params: Params):
-            q_data = self.q_net.apply(q_params, batch.obs, batch.actions)            # [2, B, N]
-            penalties = jnp.mean(jax.vmap(cql_penalty, in_axes=(0, None, 0))(self.q_net.apply(q_params, obs, proposals),
-                                                                             log_density, q_data),
+            q = self.q_net.apply(q_params, batch.obs, actions)                       # [2, 1 + 3M, B, N]
+            q_data = q[:, 0]
+            penalties = jnp.mean(jax.vmap(cql_penalty, in_axes=(0, None, 0))(q[:, 1:], log_density, q_data),
                                  axis=-1)   # averaged over the agents, as their TD losses are
             loss, td = twin_critic_loss(y, q_data, penalties, c.cql_alpha)
             return loss, (td, jnp.mean(penalties), q_data)

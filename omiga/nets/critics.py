@@ -15,7 +15,11 @@ from omiga.nets.layers import AgentMLP
 
 class LocalQ(nn.Module):
     """Q_i(o_i, a_i) -> [..., N]. Continuous: the action is an input. Discrete: one output per action,
-    read at ``actions`` (or all K values returned when ``actions`` is None)."""
+    read at ``actions`` (or all K values returned when ``actions`` is None).
+
+    Continuous actions with extra leading axes, ``[*S, B.., N, A]`` at ``obs [B.., N, D]``, are that many sampled
+    actions per observation -> ``[*S, B.., N]``: the observation's part of the first layer is computed once for
+    all of them (:func:`omiga.nets.layers.mlp_forward_sampled`), as if ``obs`` were broadcast to every sample."""
 
     hidden: Sequence[int]
     num_agents: int
@@ -27,8 +31,12 @@ class LocalQ(nn.Module):
     @nn.compact
     def __call__(self, obs: jnp.ndarray, actions: jnp.ndarray | None) -> jnp.ndarray:
         if not self.discrete:
-            x = jnp.concatenate([obs, actions], axis=-1)
-            return AgentMLP(self.hidden, 1, self.num_agents, self.shared, self.compute_dtype)(x)[..., 0]
+            mlp = AgentMLP(self.hidden, 1, self.num_agents, self.shared, self.compute_dtype)
+            if actions.ndim == obs.ndim:
+                return mlp(jnp.concatenate([obs, actions], axis=-1))[..., 0]
+            samples = actions.shape[:actions.ndim - obs.ndim]
+            flat = actions.reshape(-1, *obs.shape[:-1], actions.shape[-1])
+            return mlp(obs, flat)[..., 0].reshape(*samples, *obs.shape[:-1])
         q_all = AgentMLP(self.hidden, self.num_actions, self.num_agents, self.shared, self.compute_dtype)(obs)
         if actions is None:
             return q_all
