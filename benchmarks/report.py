@@ -1,6 +1,7 @@
-"""Render the benchmark records as the markdown tables of benchmarks/README.md, docs/algorithms/README.md, omiga.md and
-docs/smax.md (never typed by hand): the speed benchmarks' JSON here, the authors-comparison records, and the run records of
-``omiga bench baselines``, ``table1-smac`` and ``mixed-smac`` under results/records.
+"""Render the benchmark records as the markdown tables of benchmarks/README.md, docs/algorithms/README.md, omiga.md,
+docs/smax.md and docs/datasets/diagnostic-game.md (never typed by hand): the speed benchmarks' JSON here, the
+authors-comparison records, and the run records of ``omiga bench baselines``, ``table1-smac``, ``mixed-smac`` and
+``diagnostic`` under results/records.
 
     python benchmarks/report.py            # print the tables
     python benchmarks/report.py --write    # replace the generated blocks in those files
@@ -24,6 +25,7 @@ HERE = Path(__file__).resolve().parent
 SMAX_DOC = HERE.parent / "docs" / "smax.md"
 ALGORITHMS_README = HERE.parent / "docs" / "algorithms" / "README.md"
 OMIGA_DOC = HERE.parent / "docs" / "algorithms" / "omiga.md"
+GAME_DOC = HERE.parent / "docs" / "datasets" / "diagnostic-game.md"
 RECORDS = HERE.parent / "results" / "records"   # `omiga bench` writes them
 
 
@@ -47,7 +49,8 @@ def blocks() -> dict[Path, dict[str, str]]:
     out = {HERE / "README.md": readme}
     for target, block, suites, smax in ((ALGORITHMS_README, "baselines", ("baselines",), False),
                                         (SMAX_DOC, "smax_results", ("baselines",), True),
-                                        (SMAX_DOC, "smax_table1", ("table1-smac", "mixed-smac"), True)):
+                                        (SMAX_DOC, "smax_table1", ("table1-smac", "mixed-smac"), True),
+                                        (GAME_DOC, "diagnostic", ("diagnostic",), False)):
         table = suite_table(RECORDS, suites, smax)
         if table is not None:
             out.setdefault(target, {})[block] = table

@@ -285,6 +285,15 @@ def _alpha_auto_groups(protocol: Protocol) -> tuple[Group, ...]:
               for dataset, overrides in ALPHA_AUTO_PAPER_ONLY.items()))
 
 
+DIAGNOSTIC_DATASETS = ("polygame-twopeaks-mixed", "polygame-twopeaks-h10-mixed")
+"""The ``diagnostic`` suite's datasets: the diagnostic game (docs/datasets/diagnostic-game.md) in one round and in ten,
+where filtering whole episodes by return no longer isolates the good rounds."""
+DIAGNOSTIC_OMIGA_OVERRIDES = ({}, {"alpha": "auto"}, {"alpha": 0.1})
+"""OMIGA at its default alpha (10), at 'auto' and at 0.1: the two modes' rewards differ by 0.5, and the policy weights
+exp(w (Q_i - V_i) / alpha) pick one mode, rather than average both, only at a temperature well below that."""
+DIAGNOSTIC_REDUCED = Protocol(steps=5000, seeds=(0, 1, 2), eval_every=1000, checkpoint_every=5000)
+
+
 def named_suites() -> dict[str, Suite]:
     """The paper's experiments (SMAX suites list the SMAX datasets the registry holds)."""
     mujoco_algos = _registered(BASELINE_ORDER)
@@ -351,6 +360,14 @@ def named_suites() -> dict[str, Suite]:
                               Protocol(steps=10_000, seeds=(0, 1, 2), eval_every=5000, checkpoint_every=1000)),)},
             "10k steps instead of 1e6, 3 seeds instead of 5, the two MuJoCo datasets in their lite size; "
             "the SMAX datasets (6h_vs_8z, 1000 episodes) at full size"),
+        Suite("diagnostic", "The diagnostic cooperative game (known optimum, a data mean that scores 0): BC, filtered BC "
+                            "(top 10%) and OMIGA at alpha 10, 'auto' and 0.1", {
+            "full": (Group(("bc", "bc-top10"), DIAGNOSTIC_DATASETS, FULL),
+                     Group(("omiga",), DIAGNOSTIC_DATASETS, FULL, overrides=DIAGNOSTIC_OMIGA_OVERRIDES)),
+            "reduced": (Group(("bc", "bc-top10"), DIAGNOSTIC_DATASETS, DIAGNOSTIC_REDUCED),
+                        Group(("omiga",), DIAGNOSTIC_DATASETS, DIAGNOSTIC_REDUCED, overrides=DIAGNOSTIC_OMIGA_OVERRIDES))},
+            "5k steps instead of 1e6 (the game's datasets hold 10k and 100k transitions), 3 seeds instead of 5, "
+            "evaluated every 1k"),
         Suite("smoke", "Two algorithms x two seeds on hopper-3x1-medium-lite for a few hundred steps (checks a setup)", {
             "reduced": (Group(("bc", "omiga"), ("hopper-3x1-medium-lite",),
                               Protocol(steps=400, seeds=(0, 1), eval_every=200, eval_episodes=2, checkpoint_every=200)),)},

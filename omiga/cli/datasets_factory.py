@@ -70,7 +70,7 @@ def run_list(args) -> int:
         r = e.get("returns", {})
         b = e.get("behaviour", {})
         cached = reg.dataset_path(name).exists()
-        digits = 1 if "win_rate" in e else 0   # SMAX returns live on a 20-point scale
+        digits = reg.return_digits(e, registry)
         best, count = reg.best_behaviour_policy(e), len(e.get(reg.BEHAVIOUR_POLICIES) or ())
         policy = "-" if best is None else (f"{best['mean']:.{digits}f} ± {best['std']:.{digits}f}"
                                            + (f" (best of {count})" if count > 1 else ""))

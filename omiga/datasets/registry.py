@@ -138,6 +138,14 @@ def behaviour_policies_problem(value: Any) -> str | None:
     return None
 
 
+def return_digits(entry: dict[str, Any], registry: dict[str, Any]) -> int:
+    """Decimals that lists show a registry entry's returns with: 1 on SMAX's 20-point scale, 3 in the diagnostic
+    game (returns of 0 to 10), none on MaMuJoCo (returns in the thousands)."""
+    if "win_rate" in entry:
+        return 1
+    return 3 if registry["tasks"].get(entry["task"], {}).get("env") == "polygame" else 0
+
+
 def best_behaviour_policy(entry: dict[str, Any]) -> dict[str, Any] | None:
     """The behaviour policy of highest noise-free mean return of a registry entry (None: none measured)."""
     return max(entry.get(BEHAVIOUR_POLICIES) or (), key=lambda item: item["mean"], default=None)
