@@ -151,6 +151,22 @@ def test_the_registry_knows_the_optimum_and_the_strategies_noise_free_returns() 
     assert (measured["mean"], measured["std"], measured["episodes"]) == (pytest.approx(5.0), pytest.approx(0.0), 32)
 
 
+def test_bc_scores_at_least_a_fifth_below_the_best_behaviour_policy_and_the_card_shows_it() -> None:
+    """Issue 55 item 3's acceptance, on the committed measurement: every game dataset in the diagnostic suite has
+    BC's 3 seeds at most 80% of the best behaviour strategy's noise-free return, and its card shows BC's and OMIGA's
+    numbers next to the optimum (the card is generated from the entry: test_registry_consistency)."""
+    measured = [n for n in GAME_NAMES if "benchmark" in REGISTRY["datasets"][n]]
+    assert {"polygame-twopeaks-mixed", "polygame-twopeaks-h10-mixed"} <= set(measured)
+    for name in measured:
+        entry = REGISTRY["datasets"][name]
+        cells = {cell["label"]: cell for cell in entry["benchmark"]["cells"]}
+        assert len(cells["bc"]["returns"]) == 3 and "omiga" in cells
+        assert cells["bc"]["mean"] <= 0.8 * reg.best_behaviour_policy(entry)["mean"]
+        card = (REPO / entry["card"]).read_text()
+        for label in ("known optimum", "bc", "omiga"):
+            assert f"| {label} |" in card
+
+
 def test_the_diagnostic_suite_trains_bc_filtered_bc_and_omiga_for_seconds() -> None:
     from omiga.bench.suites import named_suites
 

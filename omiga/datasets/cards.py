@@ -287,7 +287,11 @@ def polygame_card_markdown(name: str, entry: dict[str, Any], task_refs: dict[str
                     for i in entry[reg.BEHAVIOUR_POLICIES]), "", "</details>", ""]
     bench = entry.get("benchmark")
     lines += ["## Measured: BC, filtered BC and OMIGA against the optimum", ""]
-    if bench is None:
+    if bench is None and entry["size"] == "lite":
+        full = name.removesuffix("-lite")
+        lines += [f"The `diagnostic` suite trains on the full size, [{full}]({full}.md); this lite size is for quick "
+                  "checks.", ""]
+    elif bench is None:
         lines += ["Not measured yet: `omiga bench diagnostic`, then `scripts/behaviour/make_polygame_registry.py`.", ""]
     else:
         lines += [f"Final evaluation of the `{bench['suite']}` suite's {bench['protocol']} protocol (its run records "
@@ -301,6 +305,12 @@ def polygame_card_markdown(name: str, entry: dict[str, Any], task_refs: dict[str
                   *(f"| {cell['label']} | {cell['steps']:,} | {len(cell['returns'])} | {cell['mean']:.3f} ± "
                     f"{cell['std']:.3f} | {score(cell['mean']):.1f} | {100 * cell['mean'] / opt['mean']:.0f}% |"
                     for cell in bench["cells"]), ""]
+        bc = next((cell for cell in bench["cells"] if cell["label"] == "bc"), None)
+        if bc is not None:
+            met = bc["mean"] <= 0.8 * best["mean"]
+            lines += [f"Acceptance (issue 55: BC at least 20% below the best behaviour policy, over "
+                      f"{len(bc['returns'])} seeds): **{'met' if met else 'not met'}**, BC returns "
+                      f"{100 * bc['mean'] / best['mean']:.0f}% of it.", ""]
     lines += [
         f"![return histogram]({histogram_name})", "",
         "## Normalisation references", "",
