@@ -664,11 +664,13 @@ def test_committed_report_is_the_one_the_committed_records_generate(tmp_path: Pa
 
 
 def test_generated_doc_tables_are_the_ones_benchmarks_report_generates() -> None:
-    """The tables of benchmarks/README.md, docs/algorithms/README.md, docs/algorithms/omiga.md and docs/smax.md are
-    generated from the committed speed files and records by benchmarks/report.py, never edited by hand."""
+    """The tables of benchmarks/README.md, docs/algorithms/README.md, docs/algorithms/omiga.md, docs/smax.md and
+    docs/datasets/diagnostic-game.md are generated from the committed speed files and records by benchmarks/report.py,
+    never edited by hand."""
     module = load_script(REPO / "benchmarks" / "report.py", "benchmarks_report")
     generated = module.blocks()
-    assert {path.name for path in generated} == {"README.md", "smax.md", "omiga.md"} and len(generated) == 4
+    assert {path.name for path in generated} == {"README.md", "smax.md", "omiga.md", "diagnostic-game.md"}
+    assert len(generated) == 5
     for path, blocks in generated.items():
         assert module.rendered(path, blocks) == path.read_text(), f"{path} is stale: run benchmarks/report.py --write"
 
