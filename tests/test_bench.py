@@ -80,8 +80,11 @@ def test_named_suites_build_every_protocol():
                                                    for q in ("medium", "medium-replay")}
     alpha = suites["alpha"].cells("reduced")
     assert sorted({dict(c.overrides)["alpha"] for c in alpha}) == [0.5, 1.0, 2.0, 10.0, 50.0]
-    assert {c.dataset for c in suites["table1-smac"].cells("reduced")} >= {
-        "smax-6h_vs_8z-good-lite", "smax-6h_vs_8z-medium-lite", "smax-6h_vs_8z-poor-lite"}
+    # the SMAX suites train on the full 1000-episode datasets (the paper's size) in both protocols
+    smax_reduced = {c.dataset for c in suites["table1-smac"].cells("reduced")}
+    assert smax_reduced >= {"smax-6h_vs_8z-good", "smax-6h_vs_8z-medium", "smax-6h_vs_8z-poor"}
+    assert smax_reduced == {c.dataset for c in suites["table1-smac"].cells("full")}
+    assert not any(d.endswith("-lite") for d in smax_reduced)
 
 
 def test_alpha_auto_suite_compares_auto_with_fixed_alphas_and_the_papers_settings():
@@ -480,7 +483,7 @@ def test_suites_share_the_run_folder_of_the_same_training():
                     if c.dataset == "halfcheetah-6x1-medium-lite"}
     assert alpha_medium[1.0] in ablation and all(alpha_medium[a] not in ablation for a in (0.5, 2.0, 10.0, 50.0))
     # the paper's alpha 2 on 6h_vs_8z-poor is what omiga uses there anyway: the same folder as no override
-    cell = next(c for c in suites["table1-smac"].cells("reduced") if c.algo == "omiga" and c.dataset == "smax-6h_vs_8z-poor-lite")
+    cell = next(c for c in suites["table1-smac"].cells("reduced") if c.algo == "omiga" and c.dataset == "smax-6h_vs_8z-poor")
     assert dataclasses.replace(cell, overrides=(("alpha", 2),)).run_key == dataclasses.replace(cell, overrides=()).run_key
     assert dataclasses.replace(cell, overrides=(("alpha", 3.0),)).run_key != cell.run_key
     longer = dataclasses.replace(cell, protocol=dataclasses.replace(cell.protocol, eval_episodes=8))
