@@ -19,7 +19,7 @@ from pathlib import Path
 from omiga.bench.records import load_records
 from omiga.bench.cells import prepare
 from omiga.bench.tables import CELLS_TEXT, paper_settings_text, protocol_text, results_table
-from omiga.bench.speed_tables import algorithm_speed_table, speed_table
+from omiga.bench.speed_tables import against_table, algorithm_speed_table, speed_table
 
 HERE = Path(__file__).resolve().parent
 SMAX_DOC = HERE.parent / "docs" / "smax.md"
@@ -44,16 +44,18 @@ def blocks() -> dict[Path, dict[str, str]]:
     # train_speed.json (the project's reference machine) and train_speed_<machine>.json from other CPUs,
     # each into the README block named after its file
     readme = {path.stem: speed_table(json.loads(path.read_text())) for path in sorted(results.glob("train_speed*.json"))}
-    if (results / "algorithm_speed.json").exists():
-        readme["algorithm_speed"] = algorithm_speed_table(json.loads((results / "algorithm_speed.json").read_text()))
+    # algorithm_speed.json and algorithm_speed_<name>.json (e.g. a run --against an earlier commit), likewise
+    for path in sorted(results.glob("algorithm_speed*.json")):
+        record = json.loads(path.read_text())
+        readme[path.stem] = algorithm_speed_table(record) + ("\n\n" + against_table(record) if "against" in record else "")
     out = {HERE / "README.md": readme}
     for target, block, suites, smax in ((ALGORITHMS_README, "baselines", ("baselines",), False),
                                         (SMAX_DOC, "smax_results", ("baselines",), True),
                                         (SMAX_DOC, "smax_table1", ("table1-smac", "mixed-smac"), True),
                                         (GAME_DOC, "diagnostic", ("diagnostic",), False)):
         table = suite_table(RECORDS, suites, smax)
-        if table is not None:
-            out.setdefault(target, {})[block] = table
+        out.setdefault(target, {})[block] = table or (f"No records yet: `omiga bench {' / '.join(suites)} --protocol reduced` "
+                                                      "writes them.")
     out.setdefault(SMAX_DOC, {})["smax_levels"] = smax_levels_table(HERE.parent / "omiga" / "registry" / "checkpoints")
     out.setdefault(OMIGA_DOC, {})["authors_comparison"] = _authors_comparison().table(HERE.parent / "results" / "authors-comparison").rstrip("\n")
     return out

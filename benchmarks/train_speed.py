@@ -15,6 +15,10 @@ Measurements are interleaved in ``--rounds`` rounds (each config ``--seconds`` p
 changes hit every config alike; the best round is reported (load only ever slows a run down) with the
 median alongside. Prints a table and writes ``--out`` (JSON, atomically).
 
+``--against DIR`` and ``--against-xla-flags FLAGS`` measure every JAX configuration a second time in a worker
+process, in the same rounds: with the omiga package of another checkout (e.g. a git worktree of the commit before
+a change) and/or under other ``XLA_FLAGS`` (read once per process, so a flag can only differ between processes).
+
     python benchmarks/train_speed.py                       # all shapes, float32 + bfloat16, 1 and 5 seeds
     python benchmarks/train_speed.py --shapes ant --seconds 1 --rounds 2 --seeds-batch 1
 """
@@ -40,7 +44,9 @@ if "--profile" in sys.argv[1:]:  # per-op timings need XLA:CPU's TraceMe annotat
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_enable_xprof_traceme=true").strip()
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+# The checkout whose omiga package is measured: this one, or another in an --against worker (set by its parent).
+CODE = Path(os.environ.get("OMIGA_BENCH_CODE") or REPO)
+sys.path.insert(0, str(CODE))
 sys.path.insert(0, str(REPO / "benchmarks"))
 
 import jax  # noqa: E402
@@ -102,14 +108,15 @@ def update_flops(num_agents: int, obs_dim: int, action_dim: int, batch: int = BA
 
 
 # ------------------------------------------------------------------------------------------ timing
-def timed(run_once: Callable[[], int], seconds: float) -> float:
-    """Calls ``run_once`` (returns how many updates it ran, blocking) for ``seconds``; updates/s."""
-    done, start = 0, time.perf_counter()
+def timed(run_once: Callable[[], int], seconds: float) -> tuple[float, float]:
+    """Calls ``run_once`` (returns how many updates it ran, blocking) for ``seconds``; (updates/s, updates per
+    CPU-second of this process, all its threads: on a machine shared with other work that figure varies less)."""
+    done, start, cpu_start = 0, time.perf_counter(), time.process_time()
     while True:
         done += run_once()
         elapsed = time.perf_counter() - start
         if elapsed >= seconds:
-            return done / elapsed
+            return done / elapsed, done / max(time.process_time() - cpu_start, 1e-9)
 
 
 def synthetic_data(num_agents: int, obs_dim: int, action_dim: int, seed: int = 0) -> DeviceData:
@@ -134,7 +141,7 @@ class JaxConfig:
 
     def __init__(self, shape: str, dtype: str, seeds: int, chunk: int, algo: str = "omiga"):
         n, o, a = SHAPES[shape]
-        self.shape, self.dtype, self.seeds, self.chunk = shape, dtype, seeds, chunk
+        self.shape, self.dtype, self.seeds, self.chunk, self.algo = shape, dtype, seeds, chunk, algo
         self.data = synthetic_data(n, o, a)
         spec = LearnerSpec(num_agents=n, obs_dim=o, state_dim=o, action_sizes=(a,) * n, discrete=False)
         fields = {f.name for f in dataclasses.fields(algorithm_entry(algo).config)}
@@ -169,16 +176,16 @@ class JaxConfig:
         return bool(all(np.isfinite(np.asarray(v)).all() for v in metrics.values()))
 
 
-class TorchWorker:
-    """The PyTorch reference in a subprocess (``torch_reference.py --serve``), driven line by line.
+class Worker:
+    """A subprocess answering one JSON line per JSON request line; its stderr is kept for the error message
+    should it exit."""
 
-    A separate process keeps torch's OpenMP runtime at its own (default) settings and keeps the two
-    frameworks' thread pools from being resident in one process.
-    """
+    name = "worker"
 
-    def __init__(self):
-        self.proc = subprocess.Popen([sys.executable, str(REPO / "benchmarks" / "torch_reference.py"), "--serve"],
-                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, cwd=REPO)
+    def __init__(self, command: list[str], env: dict[str, str] | None = None):
+        self.stderr = tempfile.TemporaryFile(mode="w+")
+        self.proc = subprocess.Popen(command, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self.stderr,
+                                     text=True, cwd=REPO, env=env)
 
     def request(self, **req: Any) -> dict[str, Any]:
         assert self.proc.stdin is not None and self.proc.stdout is not None
@@ -186,13 +193,64 @@ class TorchWorker:
         self.proc.stdin.flush()
         line = self.proc.stdout.readline()
         if not line:
-            raise RuntimeError("the torch reference worker exited")
+            self.stderr.seek(0)
+            tail = "".join(self.stderr.readlines()[-5:])
+            raise SystemExit(f"train_speed.py: error: the {self.name} exited:\n{tail}")
         return json.loads(line)
 
     def close(self) -> None:
         if self.proc.stdin:
             self.proc.stdin.close()
         self.proc.wait(timeout=30)
+        self.stderr.close()
+
+
+class TorchWorker(Worker):
+    """The PyTorch reference in a subprocess (``torch_reference.py --serve``), driven line by line.
+
+    A separate process keeps torch's OpenMP runtime at its own (default) settings and keeps the two
+    frameworks' thread pools from being resident in one process.
+    """
+
+    name = "torch reference worker"
+
+    def __init__(self):
+        super().__init__([sys.executable, str(REPO / "benchmarks" / "torch_reference.py"), "--serve"])
+
+
+class AgainstWorker(Worker):
+    """This script's JAX configurations in a subprocess (``--serve``), measured beside this process's in the same
+    rounds: with another checkout's omiga (``code``) and/or other ``XLA_FLAGS`` (``xla_flags``; None keeps ours)."""
+
+    name = "--against worker"
+
+    def __init__(self, code: Path | None, xla_flags: str | None):
+        env = dict(os.environ, OMIGA_BENCH_CODE=str(code or REPO))
+        if xla_flags is not None:
+            env["XLA_FLAGS"] = xla_flags
+        super().__init__([sys.executable, str(Path(__file__).resolve()), "--serve"], env)
+
+
+def serve() -> int:
+    """``--serve``: the :class:`AgainstWorker`'s side. Requests: ``setup`` (configs as JaxConfig arguments, the
+    compilation cache) compiles and warms them; ``run`` (index, seconds) times one and answers its it/s."""
+    configs: list[JaxConfig] = []
+    for line in sys.stdin:
+        req = json.loads(line)
+        if req["cmd"] == "setup":
+            if req["cache_dir"]:
+                jax.config.update("jax_compilation_cache_dir", req["cache_dir"])
+                jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+            configs = [JaxConfig(*args) for args in req["configs"]]
+            with concurrent.futures.ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
+                list(pool.map(lambda c: c.compile(), configs))
+            answer = {"finite": [c.warm() for c in configs], "flops": [c.xla_flops_per_update() for c in configs],
+                      "compile_s": [round(c.compile_s, 1) for c in configs], "git": git_commit(CODE),
+                      "jax": jax.__version__, "xla_flags": os.environ.get("XLA_FLAGS")}
+        else:
+            answer = dict(zip(("it_per_s", "it_per_cpu_s"), timed(configs[req["index"]].run_once, req["seconds"])))
+        print(json.dumps(answer), flush=True)
+    return 0
 
 
 # -------------------------------------------------------------------------------------------- peak
@@ -307,9 +365,9 @@ def profile_breakdown(config: "JaxConfig", seconds: float) -> dict[str, Any]:
             "share_of_op_time": {k: round(v / op_time, 3) for k, v in total.most_common()}}
 
 # ------------------------------------------------------------------------------------------ report
-def git_commit() -> dict[str, Any]:
+def git_commit(checkout: Path = REPO) -> dict[str, Any]:
     def git(*args: str) -> str:
-        return subprocess.run(["git", *args], cwd=REPO, capture_output=True, text=True, check=False).stdout.strip()
+        return subprocess.run(["git", *args], cwd=checkout, capture_output=True, text=True, check=False).stdout.strip()
 
     dirty = git("status", "--porcelain", "--untracked-files=no", "--", "omiga", "benchmarks/*.py")
     return {"commit": git("rev-parse", "HEAD"), "uncommitted_changes_in_package_or_benchmark_code": bool(dirty)}
@@ -330,6 +388,20 @@ def recorded_path(path: str | os.PathLike | None) -> str | None:
 def summary(values: list[float]) -> dict[str, Any]:
     return {"best": round(max(values), 1), "median": round(statistics.median(values), 1),
             "rounds": [round(v, 1) for v in values]}
+
+
+def ratios(ours: list[float], theirs: list[float]) -> dict[str, float]:
+    """Ours over theirs: best over best, and the median of the rounds' ratios (each round measures the two back to
+    back, so a change of load hits both)."""
+    return {"best": round(max(ours) / max(theirs), 3),
+            "median_of_rounds": round(statistics.median(a / b for a, b in zip(ours, theirs)), 3)}
+
+
+def against_summary(ours: list[float], theirs: list[float], ours_cpu: list[float],
+                    theirs_cpu: list[float]) -> dict[str, Any]:
+    """The worker's it/s and it per CPU-second of one configuration, and ours over them (:func:`ratios`)."""
+    return {"iterations_per_s": summary(theirs), "iterations_per_cpu_s": summary(theirs_cpu),
+            "ratio": ratios(ours, theirs), "cpu_ratio": ratios(ours_cpu, theirs_cpu)}
 
 
 def print_table(result: dict[str, Any]) -> None:
@@ -374,6 +446,8 @@ def print_table(result: dict[str, Any]) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    if (sys.argv[1:] if argv is None else argv) == ["--serve"]:
+        return serve()
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--shapes", default="ant,hopper,halfcheetah", help="comma list of " + ",".join(SHAPES))
     parser.add_argument("--dtypes", default="float32,bfloat16", help="omiga compute dtypes")
@@ -393,6 +467,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--cache-dir", default=str(REPO / ".cache" / "jax"),
                         help="persistent XLA compilation cache (default .cache/jax in the checkout; '' to disable); "
                              "saves the compile time of reruns")
+    parser.add_argument("--against", type=Path, default=None, metavar="DIR",
+                        help="also measure every JAX configuration with the omiga package of checkout DIR (e.g. a git "
+                             "worktree of an earlier commit), in a worker process, in the same rounds")
+    parser.add_argument("--against-xla-flags", default=None, metavar="FLAGS",
+                        help="the worker's XLA_FLAGS ('' for none; default: this process's); alone, it compares "
+                             "this checkout under two sets of flags")
     parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "train_speed.json")
     args = parser.parse_args(argv)
     shapes = [s for s in args.shapes.split(",") if s]
@@ -401,6 +481,9 @@ def main(argv: list[str] | None = None) -> int:
     unknown = [s for s in shapes if s not in SHAPES]
     if unknown:
         parser.error(f"unknown shapes {unknown} (known: {', '.join(SHAPES)})")
+    if args.against is not None and not (args.against / "omiga" / "__init__.py").is_file():
+        parser.error(f"--against {args.against}: not a checkout of omiga (no omiga/__init__.py there)")
+    against = args.against is not None or args.against_xla_flags is not None
     with_torch = not args.no_torch
     if args.cache_dir:
         jax.config.update("jax_compilation_cache_dir", args.cache_dir)
@@ -417,12 +500,22 @@ def main(argv: list[str] | None = None) -> int:
     print("compiling training chunks ...", flush=True)
     jax_configs = {(s, d, n): JaxConfig(s, d, n, args.chunk) for s in shapes for d in dtypes for n in seeds_batch}
     algos = [a for a in args.algos.split(",") if a]
-    # Every algorithm and omiga itself at float32, 1 seed, with XLA's FLOP count: like for like.
+    # Every algorithm and omiga itself at float32, 1 seed, with XLA's FLOP count: like for like. OMIGA's row is its
+    # float32 1-seed configuration above where the run has one (measured once, recorded under both keys).
+    aliases = {(s, "omiga"): (s, "float32", 1) for s in shapes if (s, "float32", 1) in jax_configs}
     for a in ["omiga"] + algos:
-        jax_configs.update({(s, a): JaxConfig(s, "float32", 1, args.chunk, algo=a) for s in shapes})
+        jax_configs.update({(s, a): JaxConfig(s, "float32", 1, args.chunk, algo=a) for s in shapes if (s, a) not in aliases})
     with concurrent.futures.ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
         list(pool.map(lambda c: c.compile(), jax_configs.values()))
     finite = {"/".join(map(str, key)): c.warm() for key, c in jax_configs.items()}
+    keys = list(jax_configs)
+    against_worker = AgainstWorker(args.against, args.against_xla_flags) if against else None
+    if against_worker is not None:  # compiled after ours: one CPU-heavy process at a time
+        configs = [[c.shape, c.dtype, c.seeds, c.chunk, c.algo] for c in jax_configs.values()]
+        against_setup = against_worker.request(cmd="setup", configs=configs, cache_dir=args.cache_dir)
+        against_flops = dict(zip(keys, against_setup["flops"]))
+        finite.update({"against/" + "/".join(map(str, key)): ok for key, ok in zip(keys, against_setup["finite"])})
+    jax_configs.update({alias: jax_configs[key] for alias, key in aliases.items()})
     if with_torch:
         for s in shapes:
             for t in thread_counts:
@@ -434,7 +527,27 @@ def main(argv: list[str] | None = None) -> int:
     peaks = measure_peaks(args.peak_seconds, worker)
     loads.append(os.getloadavg()[0])
 
-    timings: dict[tuple, list[float]] = {}
+    timings: dict[tuple, list[float]] = {}   # it/s per round (torch and JAX configurations)
+    cpu_timings: dict[tuple, list[float]] = {}   # it per CPU-second per round (JAX configurations)
+    against_timings: dict[tuple, list[float]] = {}
+    against_cpu_timings: dict[tuple, list[float]] = {}
+
+    def measure(key: tuple, rnd: int) -> None:
+        """One round of a JAX configuration, and of the worker's right before or after it (alternately)."""
+        def ours() -> None:
+            rate, cpu_rate = timed(jax_configs[key].run_once, args.seconds)
+            timings.setdefault(key, []).append(rate)
+            cpu_timings.setdefault(key, []).append(cpu_rate)
+
+        def theirs() -> None:
+            answer = against_worker.request(cmd="run", index=keys.index(key), seconds=args.seconds)
+            against_timings.setdefault(key, []).append(answer["it_per_s"])
+            against_cpu_timings.setdefault(key, []).append(answer["it_per_cpu_s"])
+
+        for run in ([ours] if against_worker is None else [ours, theirs] if rnd % 2 == 0 else [theirs, ours]):
+            run()
+            loads.append(os.getloadavg()[0])
+
     for rnd in range(args.rounds):
         print(f"round {rnd + 1}/{args.rounds} ...", flush=True)
         for s in shapes:
@@ -445,12 +558,15 @@ def main(argv: list[str] | None = None) -> int:
                     loads.append(os.getloadavg()[0])
             for d in dtypes:
                 for n in seeds_batch:
-                    c = jax_configs[(s, d, n)]
-                    timings.setdefault((s, d, n), []).append(timed(c.run_once, args.seconds) * 1.0)
-                    loads.append(os.getloadavg()[0])
+                    measure((s, d, n), rnd)
             for a in ["omiga"] + algos:
-                timings.setdefault((s, a), []).append(timed(jax_configs[(s, a)].run_once, args.seconds))
-                loads.append(os.getloadavg()[0])
+                if (s, a) not in aliases:
+                    measure((s, a), rnd)
+    for alias, key in aliases.items():
+        timings[alias], cpu_timings[alias] = timings[key], cpu_timings[key]
+        if against_worker is not None:
+            against_timings[alias], against_flops[alias] = against_timings[key], against_flops[key]
+            against_cpu_timings[alias] = against_cpu_timings[key]
 
     shape_results: dict[str, Any] = {}
     for s in shapes:
@@ -478,7 +594,8 @@ def main(argv: list[str] | None = None) -> int:
                 total = [v * n for v in timings[(s, d, n)]]
                 m: dict[str, Any] = {"seeds": n, "compile_s": round(jax_configs[(s, d, n)].compile_s, 1),
                                      "seed_iterations_per_s": summary(total),
-                                     "iterations_per_s_per_seed": summary([v / n for v in total])}
+                                     "iterations_per_s_per_seed": summary([v / n for v in total]),
+                                     "seed_iterations_per_cpu_s": summary([v * n for v in cpu_timings[(s, d, n)]])}
                 best = m["seed_iterations_per_s"]["best"]
                 m["gflops"] = round(best * flops["total"] / 1e9, 1)
                 m["share_of_fp32_peak"] = round(m["gflops"] / peaks["float32_peak_gflops"], 3)
@@ -486,6 +603,10 @@ def main(argv: list[str] | None = None) -> int:
                 if torch_best:
                     m["speedup_vs_torch"] = round(best / torch_best, 2)
                     m["speedup_vs_published_torch"] = round(best / PUBLISHED_TORCH[s], 2)
+                if against_worker is not None:
+                    m["against"] = against_summary(total, [v * n for v in against_timings[(s, d, n)]],
+                                                   [v * n for v in cpu_timings[(s, d, n)]],
+                                                   [v * n for v in against_cpu_timings[(s, d, n)]])
                 r["omiga"][d][str(n)] = m
         # Other algorithms next to omiga, both float32 / 1 seed / XLA-counted FLOPs, measured in the same rounds.
         reference = summary(timings[(s, "omiga")])["best"]
@@ -493,10 +614,15 @@ def main(argv: list[str] | None = None) -> int:
         r["algorithms"] = {}
         for a in ["omiga"] + algos:
             speed, flops_a = summary(timings[(s, a)]), jax_configs[(s, a)].xla_flops_per_update()
-            r["algorithms"][a] = {"iterations_per_s": speed, "xla_flops_per_update": flops_a,
+            r["algorithms"][a] = {"iterations_per_s": speed, "iterations_per_cpu_s": summary(cpu_timings[(s, a)]),
+                                  "xla_flops_per_update": flops_a,
                                   "compile_s": round(jax_configs[(s, a)].compile_s, 1),
                                   "speed_vs_omiga": round(speed["best"] / reference, 2),
                                   "flops_vs_omiga": round(flops_a / reference_flops, 2)}
+            if against_worker is not None:
+                r["algorithms"][a]["against"] = dict(against_summary(timings[(s, a)], against_timings[(s, a)],
+                                                                     cpu_timings[(s, a)], against_cpu_timings[(s, a)]),
+                                                     xla_flops_per_update=against_flops[(s, a)])
         shape_results[s] = r
 
     result = {
@@ -526,6 +652,12 @@ def main(argv: list[str] | None = None) -> int:
                   "torch_threads_measured (the best is used); published_authors_torch_it_per_s is the "
                   "authors' own code, measured earlier on this machine (docs/reference.md)."),
     }
+    if against_worker is not None:
+        # what the worker measured: ratios in each configuration's "against" are ours over the worker's
+        result["against"] = {"code": recorded_path(args.against) if args.against is not None else "this checkout",
+                             "git": against_setup["git"], "jax": against_setup["jax"],
+                             "xla_flags": against_setup["xla_flags"]}
+        against_worker.close()
     if worker is not None:
         worker.close()
     if args.profile:
@@ -537,6 +669,13 @@ def main(argv: list[str] | None = None) -> int:
                     result["shapes"][s]["omiga"][d]["1"]["profile"] = profile_breakdown(config, args.seconds)
     write_atomic(args.out, (json.dumps(result, indent=2) + "\n").encode())
     print_table(result)
+    if against_worker is not None:
+        print(f"against {result['against']['code']} (XLA_FLAGS={result['against']['xla_flags']!r}): our it/s over its "
+              "(best / median of rounds); per CPU-second, median of rounds")
+        for s, r in result["shapes"].items():
+            cells = [f"{a} {m['against']['ratio']['best']:.2f} / {m['against']['ratio']['median_of_rounds']:.2f}; "
+                     f"{m['against']['cpu_ratio']['median_of_rounds']:.2f}" for a, m in r["algorithms"].items()]
+            print(f"  {LABELS[s]}: " + ", ".join(cells))
     print(f"wrote {args.out}")
     return 0
 

@@ -52,6 +52,31 @@ def algorithm_speed_table(record: dict[str, Any]) -> str:
     return "\n".join(rows)
 
 
+def against_table(record: dict[str, Any]) -> str:
+    """A run with ``--against``: each algorithm's float32 it/s and XLA-counted GFLOP per update in this checkout and
+    in the worker's (another checkout and/or other XLA flags), measured in the same rounds, with the ratio of the
+    best rounds and the median of the rounds' ratios."""
+    against = record["against"]
+    shapes = [k for k, shape in record["shapes"].items() if "algorithms" in shape]
+    algos = list(record["shapes"][shapes[0]]["algorithms"]) if shapes else []
+    flags = lambda value: f"`{value}`" if value else "none"
+    intro = (f"This run's code (commit {str(record['git']['commit'])[:10]}, XLA_FLAGS {flags(record['machine']['env']['XLA_FLAGS'])}) "
+             f"against {against['code']} (commit {str(against['git']['commit'])[:10]}, XLA_FLAGS {flags(against['xla_flags'])}); "
+             "it/s: best round, this / against (best over best; median of the rounds' ratios):")
+    head = "| algorithm | " + " | ".join(f"{SHAPE_NAMES.get(k, k)} it/s | GFLOP / update" for k in shapes) + " |"
+    rows = [intro, "", head, "|---|" + "---:|---:|" * len(shapes)]
+    for algo in algos:
+        cells = [algo]
+        for key in shapes:
+            m = record["shapes"][key]["algorithms"][algo]
+            a = m["against"]
+            cells += [f"{m['iterations_per_s']['best']:.1f} / {a['iterations_per_s']['best']:.1f} "
+                      f"({a['ratio']['best']:.2f}x; {a['ratio']['median_of_rounds']:.2f}x)",
+                      f"{m['xla_flops_per_update'] / 1e9:.2f} / {a['xla_flops_per_update'] / 1e9:.2f}"]
+        rows.append("| " + " | ".join(cells) + " |")
+    return "\n".join(rows)
+
+
 def seeds_batch_table(record: dict[str, Any]) -> str:
     """OMIGA's throughput per shape, compute dtype and number of seeds trained together (vmapped): seed-updates/s
     (all seeds' gradient steps per second), it/s of each seed, and the seed-updates/s relative to one seed."""
@@ -106,5 +131,7 @@ def speed_section(speed: dict[str, dict[str, Any]]) -> str:
         # the benchmark always times omiga's own row; a table of that row alone (--algos '') says nothing new
         if any(len(s.get("algorithms", {})) > 1 for s in shapes):
             parts += ["Every algorithm's update (float32, one seed):", algorithm_speed_table(record)]
+        if "against" in record:
+            parts += [against_table(record)]
         parts += ["Seeds trained together (vmapped):", seeds_batch_table(record)]
     return "\n\n".join(parts)
