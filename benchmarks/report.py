@@ -33,6 +33,8 @@ def suite_table(records_dir: Path, suites: tuple[str, ...], smax: bool) -> str |
     """The reduced-protocol records of ``suites``, their SMAX or their MuJoCo rows, as one table in
     ``omiga report``'s layout; None while there are none."""
     paths = [p for suite in suites for p in sorted((records_dir / suite / "reduced").rglob("*.json"))]
+    if not paths:
+        return None
     rows = [r for r in prepare(load_records(paths)) if (r["env"] == "smax") == smax]
     parts = [protocol_text(rows), results_table(rows), paper_settings_text(rows), CELLS_TEXT]
     return "\n\n".join(part for part in parts if part) if rows else None

@@ -131,17 +131,17 @@ def test_smax_noise_free_return_takes_the_most_probable_available_action(small_s
     actions; the item records the episodes' win rate; and a sampled rollout acts otherwise."""
     from omiga.behaviour.smax_mappo import load_smax_policy
 
-    policy_file = "smax-5m_vs_6m/poor.policy.msgpack"
-    data = SCRIPT.noise_free_rollout("smax-5m_vs_6m", policy_file, episodes=3, seed=2)
+    policy_file = "smax-corridor-standin/poor.policy.msgpack"   # a feed-forward actor: its logits are per step
+    data = SCRIPT.noise_free_rollout("smax-corridor-standin", policy_file, episodes=3, seed=2)
     policy = load_smax_policy(reg.CHECKPOINT_ROOT / policy_file)
     assert not policy.recurrent
     logits = np.asarray(policy.logits(data.obs))
     np.testing.assert_array_equal(data.actions, np.where(data.avail, logits, -np.inf).argmax(axis=-1))
     from omiga.datasets.recipes import smax_rollout
 
-    assert not np.array_equal(smax_rollout("5m_vs_6m", policy, 3, seed=2).actions[:20], data.actions[:20])
+    assert not np.array_equal(smax_rollout("corridor-standin", policy, 3, seed=2).actions[:20], data.actions[:20])
     with pytest.raises(OmigaInputError, match="^greedy: needs a policy"):
-        smax_rollout("5m_vs_6m", None, 3, seed=2, greedy=True)
+        smax_rollout("corridor-standin", None, 3, seed=2, greedy=True)
 
 
 # ------------------------------------------------------------------------------------------------- the script

@@ -241,12 +241,12 @@ def test_value_norm_statistics_are_the_mean_and_variance_of_every_target_seen():
 
 
 def test_committed_mlp_policy_files_load_as_feed_forward_actors():
-    policy = load_smax_policy(reg.CHECKPOINT_ROOT / "smax-5m_vs_6m" / "poor.policy.msgpack")
+    policy = load_smax_policy(reg.CHECKPOINT_ROOT / "smax-corridor-standin" / "poor.policy.msgpack")
     assert "actor" not in policy.header and not policy.recurrent and policy.gru_hidden is None
-    env = SmaxVecEnv("5m_vs_6m", 2)
+    env = SmaxVecEnv("corridor-standin", 2)
     obs, _, _ = env.reset(1)
     hidden = policy.initial_hidden(2)
-    assert hidden.shape == (2, 5, 0)
+    assert hidden.shape == (2, 6, 0)
     same, logits = policy.step(hidden, obs)
     assert same is hidden
     np.testing.assert_array_equal(np.asarray(logits), np.asarray(policy.logits(obs)))
@@ -325,3 +325,14 @@ def test_clipped_value_error_takes_the_larger_error_of_the_clipped_move():
     got = np.asarray(clipped_value_error(new, old, target, 0.2))
     # 1: max(0.25, 0.64) = 0.64; 2: max(0.81, 0.81); 3 moves away from its target: max(2.25, 1.44) = 2.25
     np.testing.assert_allclose(got, [0.64, 0.81, 2.25], rtol=1e-6)
+
+
+def test_committed_gru_policy_files_load_as_recurrent_actors():
+    """The IPPO runs' policies (JaxMARL's preset: a GRU of 128) roll out with their hidden state."""
+    policy = load_smax_policy(reg.CHECKPOINT_ROOT / "smax-5m_vs_6m" / "poor.policy.msgpack")
+    assert policy.recurrent and policy.gru_hidden == 128 and policy.header["actor"] == "gru"
+    env = SmaxVecEnv("5m_vs_6m", 2)
+    obs, _, avail = env.reset(1)
+    hidden, logits = policy.step(policy.initial_hidden(2), obs)
+    assert hidden.shape == (2, 5, 128) and logits.shape == avail.shape
+    assert np.abs(np.asarray(hidden)).sum() > 0
