@@ -76,7 +76,11 @@ def test_bfloat16_as_accurate_as_the_plain_bf16_formula():
     plain = jax.tree_util.tree_leaves(_value_and_grads(mlp_sampled_reference, kernels, biases, x, sampled, 30, "bfloat16"))
     rel = lambda a, b: float(np.linalg.norm(np.asarray(a, np.float64) - np.asarray(b, np.float64))
                              / max(np.linalg.norm(np.asarray(b, np.float64)), 1e-12))
-    for f, p, e in zip(fast, plain, exact):
+    # the forward pass alone (nothing differentiated: the plain row-major path) too
+    forward = [jax.jit(fn, static_argnums=(4, 5))(x, sampled, kernels, biases, 30, dtype)
+               for fn, dtype in ((mlp_forward_sampled, "bfloat16"), (mlp_sampled_reference, "bfloat16"),
+                                 (mlp_sampled_reference, "float32"))]
+    for f, p, e in zip([*fast, forward[0]], [*plain, forward[1]], [*exact, forward[2]]):
         assert rel(f, e) <= 1.25 * rel(p, e) + 1e-3
         assert rel(f, e) < 0.1
 
@@ -98,6 +102,14 @@ def test_critic_at_sampled_actions_equals_repeated_observations(net, shared: boo
 
     assert q.apply(params, obs, actions).shape == (*((2,) if net is TwinLocalQ else ()), 2, 6, 5, 3)
     _assert_trees_close(value_and_grads(obs), value_and_grads(repeated))
+
+
+def test_sampled_actions_must_end_in_the_observations_rows():
+    q = LocalQ((8,), 3, 2, False)
+    obs = jnp.zeros((5, 3, 4))
+    params = q.init(jax.random.PRNGKey(0), obs, jnp.zeros((5, 3, 2)))
+    with pytest.raises(ValueError, match=r"sampled actions \(2, 4, 3, 2\) do not end in the observations' rows \(5, 3\)"):
+        q.apply(params, obs, jnp.zeros((2, 4, 3, 2)))
 
 
 CONTINUOUS = LearnerSpec(num_agents=3, obs_dim=4, state_dim=5, action_sizes=(1, 2, 2), discrete=False)

@@ -35,6 +35,8 @@ class LocalQ(nn.Module):
             if actions.ndim == obs.ndim:
                 return mlp(jnp.concatenate([obs, actions], axis=-1))[..., 0]
             samples = actions.shape[:actions.ndim - obs.ndim]
+            if actions.shape[len(samples):-1] != obs.shape[:-1]:
+                raise ValueError(f"sampled actions {actions.shape} do not end in the observations' rows {obs.shape[:-1]}")
             flat = actions.reshape(-1, *obs.shape[:-1], actions.shape[-1])
             return mlp(obs, flat)[..., 0].reshape(*samples, *obs.shape[:-1])
         q_all = AgentMLP(self.hidden, self.num_actions, self.num_agents, self.shared, self.compute_dtype)(obs)

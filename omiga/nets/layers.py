@@ -217,7 +217,7 @@ def _mlp_sampled_row_major(x, s, kernels, biases, at, dtype):
     """Plain forward of the MLP at ``x [R, Dx]`` with ``s [S, R, Ds]`` inserted at column ``at`` -> [S * R, out]."""
     kx, ks = _split_first_kernel(kernels[0].astype(dtype), at, s.shape[-1])
     shared = _mlp_row_major(x, [kx], biases[:1], dtype)                             # [R, H]
-    y = _sampled_first_layer(shared, jnp.moveaxis(s, -1, 0)[..., None], ks).reshape(-1, shared.shape[-1])
+    y = _sampled_first_layer(shared, jnp.moveaxis(s.astype(dtype), -1, 0)[..., None], ks).reshape(-1, shared.shape[-1])
     return _mlp_row_major(jnp.maximum(y, 0.0), kernels[1:], biases[1:], dtype) if len(kernels) > 1 else y
 
 
@@ -230,7 +230,7 @@ def _mlp_sampled_fm_forward(x, s, kernels, biases, at, dtype):
     s_fm = _materialised_transpose(s.reshape(samples * rows, width).astype(dtype))  # [Ds, S * R], samples major
     shared = (_fm_dot(kx, x_fm) + biases[0][:, None])[:, None, :]                   # [H, 1, R]
     y = _sampled_first_layer(shared, s_fm.reshape(width, 1, samples, rows), ks[..., None, None])
-    hidden = [None]
+    hidden = [None]   # layer 0's inputs, x_fm and s_fm, are kept apart
     out = _fm_layers_forward(y.reshape(y.shape[0], samples * rows), cast, biases, dtype, hidden)
     return out, (cast, hidden, x_fm, s_fm, kernels[0])
 
