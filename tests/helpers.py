@@ -29,6 +29,20 @@ def load_script(path: Path, name: str) -> ModuleType:
     return module
 
 
+def registry_load_error(tmp_path: Path, registry: dict[str, Any]) -> tuple[Path, str]:
+    """Write ``registry`` as a registry file under ``tmp_path`` and load it: (its path, the one-line error)."""
+    import pytest
+
+    from omiga.datasets import registry as reg
+    from omiga.errors import OmigaInputError
+
+    path = tmp_path / "datasets.json"
+    path.write_text(json.dumps(registry))
+    with pytest.raises(OmigaInputError) as error:
+        reg.load_registry(path)
+    return path, str(error.value)
+
+
 def jax_cache_env() -> dict[str, str]:
     """Environment variables that give a child process (a CLI run, a Ray worker) the suite's persistent XLA
     compilation cache, as conftest.py gives it to the test processes."""

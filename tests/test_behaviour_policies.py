@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from helpers import load_script
+from helpers import load_script, registry_load_error
 
 from omiga.datasets import cards
 from omiga.datasets import registry as reg
@@ -79,12 +79,9 @@ def test_good_fields_pass() -> None:
 def test_loading_a_registry_with_a_bad_field_stops_with_one_line_naming_file_dataset_and_field(tmp_path: Path) -> None:
     bad = copy.deepcopy(REGISTRY)
     bad["datasets"]["hopper-3x1-medium-lite"][reg.BEHAVIOUR_POLICIES] = [item(std=-2.0)]
-    path = tmp_path / "datasets.json"
-    path.write_text(json.dumps(bad))
-    with pytest.raises(OmigaInputError) as error:
-        reg.load_registry(path)
-    assert str(error.value) == (f"{path}: dataset 'hopper-3x1-medium-lite': behaviour_policies: item 0 "
-                                "(hopper-3x1/medium.policy.msgpack): std must be >= 0 and win_rate in [0, 1]")
+    path, error = registry_load_error(tmp_path, bad)
+    assert error == (f"{path}: dataset 'hopper-3x1-medium-lite': behaviour_policies: item 0 "
+                     "(hopper-3x1/medium.policy.msgpack): std must be >= 0 and win_rate in [0, 1]")
     del bad["datasets"]["hopper-3x1-medium-lite"][reg.BEHAVIOUR_POLICIES]   # absent: not measured yet, loads
     path.write_text(json.dumps(bad))
     assert reg.load_registry(path)["datasets"]["hopper-3x1-medium-lite"]["returns"]

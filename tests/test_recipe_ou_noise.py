@@ -4,7 +4,6 @@ every episode, exactly as the data holds it; its autocorrelation; its declared r
 from __future__ import annotations
 
 import copy
-import json
 from pathlib import Path
 from typing import Any
 
@@ -15,6 +14,8 @@ from omiga.behaviour.common import load_policy
 from omiga.datasets import registry as reg
 from omiga.datasets.recipes import OUNoise, action_noise, rollout, run_recipe
 from omiga.errors import OmigaInputError
+
+from helpers import registry_load_error
 
 POLICY = "hopper-3x1/expert.policy.msgpack"
 OU = {"kind": "ou", "theta": 0.15, "sigma": 0.8}
@@ -133,14 +134,11 @@ def test_a_registry_with_a_bad_noise_option_stops_loading_with_one_line(tmp_path
     registry = copy.deepcopy(reg.load_registry())
     entry = registry["datasets"]["hopper-3x1-medium-lite"]
     entry["recipe"] = {**entry["recipe"], "noise": {**OU, "sigma": 3.0}}
-    path = tmp_path / "datasets.json"
-    path.write_text(json.dumps(registry))
-    with pytest.raises(OmigaInputError) as error:
-        reg.load_registry(path)
-    assert str(error.value) == (f"{path}: dataset 'hopper-3x1-medium-lite': recipe noise.sigma: must be in (0, 2], "
-                                "got 3.0")
+    path, error = registry_load_error(tmp_path, registry)
+    assert error == (f"{path}: dataset 'hopper-3x1-medium-lite': recipe noise.sigma: must be in (0, 2], "
+                     "got 3.0")
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(reg, "REGISTRY_FILE", path)
         code, out, err = run_cli("datasets", "build", "hopper-3x1-medium-lite", "--out-dir", tmp_path / "built")
-    assert code == 2 and err == f"omiga: error: {error.value}\n"
+    assert code == 2 and err == f"omiga: error: {error}\n"
     assert not (tmp_path / "built").exists()
