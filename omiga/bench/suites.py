@@ -294,6 +294,24 @@ exp(w (Q_i - V_i) / alpha) pick one mode, rather than average both, only at a te
 DIAGNOSTIC_REDUCED = Protocol(steps=5000, seeds=(0, 1, 2), eval_every=1000, checkpoint_every=5000)
 
 
+HEADROOM_QUALITIES = ("expert-eps", "expert-ou")
+"""The datasets with headroom (issue 55 item 3; scripts/behaviour/make_headroom.py), by the start of their quality:
+each task's expert played without its own noise, each agent's action replaced with probability P% by a uniform random
+one (expert-eps<P>), or with Ornstein-Uhlenbeck noise added (expert-ou)."""
+HEADROOM_ALGOS = ("bc", "bc-top10", "omiga")
+HEADROOM_REDUCED = Protocol(steps=50_000, seeds=(0, 1, 2), eval_every=10_000, checkpoint_every=10_000)
+"""``headroom``'s reduced protocol, on the lite datasets: its BC cells are each dataset's acceptance (BC at least 20%
+below the best behaviour policy's noise-free return; the cards show it)."""
+
+
+def _headroom_datasets(lite: bool) -> tuple[str, ...]:
+    """The registry's MaMuJoCo datasets with headroom (:data:`HEADROOM_QUALITIES`), full or lite."""
+    from omiga.datasets.registry import load_registry
+
+    return tuple(name for name, e in load_registry()["datasets"].items() if e["task"] in MUJOCO_TASKS
+                 and e["quality"].startswith(HEADROOM_QUALITIES) and (e["size"] == "lite") == lite)
+
+
 def named_suites() -> dict[str, Suite]:
     """The paper's experiments (SMAX suites list the SMAX datasets the registry holds)."""
     mujoco_algos = _registered(BASELINE_ORDER)
@@ -368,6 +386,12 @@ def named_suites() -> dict[str, Suite]:
                         Group(("omiga",), DIAGNOSTIC_DATASETS, DIAGNOSTIC_REDUCED, overrides=DIAGNOSTIC_OMIGA_OVERRIDES))},
             "5k steps instead of 1e6 (the game's datasets hold 10k and 100k transitions), 3 seeds instead of 5, "
             "evaluated every 1k"),
+        Suite("headroom", "Datasets with headroom: the 3 MaMuJoCo tasks' experts without their noise, actions replaced "
+                          "at random (eps) or with Ornstein-Uhlenbeck noise (ou): BC, filtered BC (top 10%) and OMIGA", {
+            "full": (Group(HEADROOM_ALGOS, _headroom_datasets(lite=False), FULL),),
+            "reduced": (Group(HEADROOM_ALGOS, _headroom_datasets(lite=True), HEADROOM_REDUCED),)},
+            "the 6 lite datasets (100k transitions instead of 1M), 50k steps instead of 1e6, 3 seeds instead of 5, "
+            "evaluated every 10k"),
         Suite("smoke", "Two algorithms x two seeds on hopper-3x1-medium-lite for a few hundred steps (checks a setup)", {
             "reduced": (Group(("bc", "omiga"), ("hopper-3x1-medium-lite",),
                               Protocol(steps=400, seeds=(0, 1), eval_every=200, eval_episodes=2, checkpoint_every=200)),)},

@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 from omiga.behaviour.common import parse_task  # noqa: E402
 from omiga.datasets import registry as reg  # noqa: E402
 from omiga.datasets.cards import write_card, write_index  # noqa: E402
-from omiga.data.format import load_dataset  # noqa: E402
+from omiga.data.format import MultiAgentDataset, load_dataset  # noqa: E402
 from omiga.datasets.recipes import rollout  # noqa: E402
 from omiga.datasets.verification import fingerprint  # noqa: E402
 
@@ -79,6 +79,13 @@ def behaviour_of(quality: str, selection: dict) -> dict:
             "runs": list(dict.fromkeys([medium_run, expert_run]))}
 
 
+def measurements(d: MultiAgentDataset, path: Path, seconds: float) -> dict:
+    """What a build measured, for its registry entry: checksum, fingerprint, size, episode ends, return statistics."""
+    return dict(checksum=d.checksum(), transitions=d.num_transitions, episodes=d.num_episodes, returns=d.return_stats(),
+                terminals=int(d.terminal.sum()), truncations=int(d.truncated.sum()), build_seconds=round(seconds, 1),
+                file_mb=round(path.stat().st_size / 2**20, 1), fingerprint=fingerprint(d))
+
+
 def read_registry() -> dict:
     return json.loads(reg.REGISTRY_FILE.read_text()) if reg.REGISTRY_FILE.exists() else {"version": 1, "tasks": {}, "datasets": {}}
 
@@ -130,10 +137,7 @@ def main() -> None:
             if quality == "medium-expert":  # its parts were built before; count their time as well
                 seconds += sum(registry["datasets"][p]["build_seconds"] for p in entry["recipe"]["parts"])
             d = load_dataset(path)
-            entry.update(checksum=d.checksum(), transitions=d.num_transitions, episodes=d.num_episodes,
-                         returns=d.return_stats(), terminals=int(d.terminal.sum()), truncations=int(d.truncated.sum()),
-                         build_seconds=round(seconds, 1), file_mb=round(path.stat().st_size / 2**20, 1),
-                         fingerprint=fingerprint(d))
+            entry.update(measurements(d, path, seconds))
             built[name] = d.episode_returns()
             print(f"{name}: {d.num_transitions} transitions, {d.num_episodes} episodes, return {entry['returns']['mean']:.1f} "
                   f"± {entry['returns']['std']:.1f}, {seconds:.0f} s, {entry['checksum'][:12]}", flush=True)
