@@ -66,8 +66,9 @@ ComputeDtype = Annotated[Literal["auto", "float32", "bfloat16"], pydantic.AfterV
 bf16 matrix units (:func:`omiga.devices.has_bf16_matrix_units`), float32 elsewhere."""
 Activation = Literal["tanh", "relu"]
 NonEmptyStr = Annotated[str, at.MinLen(1)]
-PolicyDistribution = Literal["gaussian", "tanh-gaussian"]
-"""A continuous policy class (:mod:`omiga.nets.policies`): a Gaussian around tanh(mean), or a tanh-squashed Gaussian."""
+PolicyDistribution = Literal["gaussian", "tanh-gaussian", "laplace"]
+"""A continuous policy class (:mod:`omiga.nets.policies`): a Gaussian around tanh(mean), a tanh-squashed Gaussian, or
+a Laplace around tanh(mean)."""
 Compat = Literal["none", "lineage"]
 """A baseline's ``compat`` option: 'none' is the method as its paper defines it; 'lineage' reproduces the
 defects of the public code behind the paper's baseline numbers (docs/algorithms/), and is not the method."""

@@ -283,11 +283,14 @@ class Exploit:
 def reference_gaussian_log_prob(distribution: str, out: np.ndarray, actions: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """log pi(a | o) [..., N] of an actor head ``out`` [..., N, 2A], written out in float64 from the definitions:
     'tanh-gaussian': log N(atanh a; mu, sigma) - log(1 - a^2 + 1e-6), with a clamped to +-(1 - 1e-7) in float32;
-    'gaussian': log N(a; tanh(mu), sigma). mu and log sigma are clamped to [-9, 9] and [-5, 2]."""
+    'gaussian': log N(a; tanh(mu), sigma); 'laplace': -|a - tanh(mu)| / b - log(2 b), b = sigma. mu and log sigma are
+    clamped to [-9, 9] and [-5, 2]."""
     out = np.asarray(out, np.float64)
     half = out.shape[-1] // 2
     mean, log_std = np.clip(out[..., :half], -9, 9), np.clip(out[..., half:], -5, 2)
     a = np.asarray(actions, np.float64)
+    if distribution == "laplace":
+        return np.sum((-np.abs(a - np.tanh(mean)) / np.exp(log_std) - log_std - np.log(2.0)) * mask, axis=-1)
     if distribution == "tanh-gaussian":
         bound = np.float64(np.float32(1 - 1e-7))   # the clamp happens in float32: 1 - 1.19e-7
         a = np.clip(a, -bound, bound)

@@ -20,7 +20,7 @@ def test_bc_loss_on_a_hand_computed_example():
     assert float(bc_loss(jnp.array([[-1.0, -2.0], [-3.0, 0.0]]))) == pytest.approx(1.5)
 
 
-@pytest.mark.parametrize("distribution", ["gaussian", "tanh-gaussian"])
+@pytest.mark.parametrize("distribution", ["gaussian", "tanh-gaussian", "laplace"])
 def test_continuous_loss_is_the_negative_log_likelihood(distribution: str):
     """The logged loss is -mean log pi, summed over each agent's real action dimensions (agent 0's padded
     dimension is ignored), under either policy distribution; saturated data actions (+-1) are included."""
@@ -32,7 +32,7 @@ def test_continuous_loss_is_the_negative_log_likelihood(distribution: str):
     out = learner.actor.apply(state.params["policy"], batch.obs)
     log_prob = reference_gaussian_log_prob(distribution, out, batch.actions, CONTINUOUS.action_mask())
     # float32's 1 - a^2 at a = 1 - 1.2e-7 keeps few digits: the tanh-Gaussian's Jacobian term agrees to ~1e-3 there
-    assert float(metrics["policy_loss"]) == pytest.approx(-log_prob.mean(), rel=1e-5 if distribution == "gaussian" else 2e-3)
+    assert float(metrics["policy_loss"]) == pytest.approx(-log_prob.mean(), rel=2e-3 if distribution == "tanh-gaussian" else 1e-5)
 
 
 def test_gaussian_likelihood_of_a_saturated_action_is_a_squared_error():
@@ -55,6 +55,36 @@ def test_gaussian_samples_stay_in_the_action_box():
     assert a.min() >= -1 and a.max() <= 1 and np.all(a[:, 0, 1] == 0)
     assert 0.2 < np.mean(a[:, 1, 0] == 1.0) < 0.6    # P(N(tanh 0.9, e^0.5) > 1) = 0.43: the clip holds real mass
     assert np.mean(a[:, 1, 0]) == pytest.approx(0.32, abs=0.08)   # E clip(N(0.72, 1.65^2), -1, 1)
+
+
+def test_laplace_samples_stay_in_the_action_box_around_the_mean():
+    mean, log_std = jnp.full((4000, 2, 2), 0.4), jnp.full((4000, 2, 2), np.log(0.2))
+    mask = jnp.array([[1.0, 0.0], [1.0, 1.0]])
+    a = np.asarray(policies.laplace_sample(jax.random.PRNGKey(0), mean, log_std, mask))
+    assert a.min() >= -1 and a.max() <= 1 and np.all(a[:, 0, 1] == 0)
+    assert np.median(a[:, 1, 0]) == pytest.approx(np.tanh(0.4), abs=0.02)
+    assert np.mean(np.abs(a[:, 1, 0] - np.tanh(0.4))) == pytest.approx(0.2, abs=0.02)   # E|X - m| = b, barely clipped
+
+
+def test_laplace_fit_of_an_expert_uniform_mixture_finds_the_expert_and_the_gaussian_does_not():
+    """Half the data's actions are the expert's 0.8, half uniform on [-1, 1]: the absolute error the Laplace policy
+    minimises is smallest at the data's median, the expert's action; the Gaussian's squared error at the mean, 0.4.
+    With saturated actions clipped from Gaussian noise (N(0.7, 0.5) clipped to [-1, 1]), the median stays 0.7."""
+    rng = np.random.default_rng(0)
+    mixture = np.where(rng.random(4000) < 0.5, 0.8, rng.uniform(-1, 1, 4000))
+    clipped = np.clip(rng.normal(0.7, 0.5, 4000), -1, 1)
+    centres = np.linspace(-0.99, 0.99, 199)
+    for data, median in ((mixture, 0.8), (clipped, 0.7)):
+        a = jnp.asarray(data, jnp.float32)[:, None, None]
+        mask = jnp.ones((1, 1))
+
+        def best(log_prob):
+            totals = [float(log_prob(jnp.full_like(a, np.arctanh(c)), jnp.zeros_like(a), a, mask).sum()) for c in centres]
+            return centres[int(np.argmax(totals))]
+
+        assert best(policies.laplace_log_prob) == pytest.approx(median, abs=0.03)
+        assert best(policies.gaussian_log_prob) == pytest.approx(np.mean(data), abs=0.01)
+    assert np.mean(mixture) < 0.45
 
 
 def test_discrete_loss_is_the_masked_cross_entropy():

@@ -102,8 +102,9 @@ def _expected_losses(learner, state, new_state, batch: Batch, key: jax.Array, li
     else:
         mean, log_std = policies.split_gaussian_head(out)
         m = c.policy_samples
-        noise = jax.random.normal(key, (m, *mean.shape))
-        if c.policy_distribution == "gaussian":
+        draw = jax.random.laplace if c.policy_distribution == "laplace" else jax.random.normal
+        noise = draw(key, (m, *mean.shape))
+        if c.policy_distribution in ("gaussian", "laplace"):
             sampled = jnp.clip(jnp.tanh(mean) + jnp.exp(log_std) * noise, -1, 1) * learner.action_mask
         else:
             sampled = jnp.tanh(mean + jnp.exp(log_std) * noise) * learner.action_mask
@@ -115,8 +116,9 @@ def _expected_losses(learner, state, new_state, batch: Batch, key: jax.Array, li
     return float(q_loss), float(-np.mean(weights * log_prob))
 
 
-@pytest.mark.parametrize(("discrete", "distribution"), [(False, "gaussian"), (False, "tanh-gaussian"), (True, "gaussian")],
-                         ids=["continuous-gaussian", "continuous-tanh-gaussian", "discrete"])
+@pytest.mark.parametrize(("discrete", "distribution"), [(False, "gaussian"), (False, "tanh-gaussian"), (False, "laplace"),
+                                                         (True, "gaussian")],
+                         ids=["continuous-gaussian", "continuous-tanh-gaussian", "continuous-laplace", "discrete"])
 @pytest.mark.parametrize("compat", ["none", "lineage"])
 def test_update_reports_the_losses_it_minimises(discrete: bool, distribution: str, compat: str):
     sizes = (4, 5, 5) if discrete else (1, 2, 2)

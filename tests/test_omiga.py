@@ -64,7 +64,7 @@ def test_tanh_gaussian_log_prob_matches_change_of_variables():
 
 @pytest.mark.parametrize("algo, shared, distribution, alpha", [
     (algo, shared, distribution, 3.0) for algo in ("omiga", "omiga-w/o-w", "omiga-local-w") for shared in (True, False)
-    for distribution in ("gaussian", "tanh-gaussian")] + [
+    for distribution in ("gaussian", "tanh-gaussian", "laplace")] + [
     ("omiga", True, "gaussian", "auto"), ("omiga-w/o-w", False, "tanh-gaussian", "auto")])
 def test_update_reports_the_losses_it_minimises(algo, shared, distribution, alpha):
     """The update's q_loss / v_loss / policy_loss equal the losses recomputed from the networks by hand; with

@@ -49,11 +49,12 @@ class LikelihoodPolicyConfig(NetworkConfig):
 
     policy_lr: UnitInterval = 5e-4
     """Adam learning rate of pi_i."""
-    policy_distribution: PolicyDistribution = "gaussian"
-    """Continuous pi_i: 'gaussian' (a ~ N(tanh(mean), std), IQL's policy class) or 'tanh-gaussian' (a = tanh(u),
-    u ~ N(mean, std), the OMIGA authors' code). Both act with tanh(mean). MaMuJoCo behaviour data holds many actions
-    at exactly +-1 (about half on HalfCheetah), where the tanh-Gaussian's likelihood needs atanh(+-(1 - 1e-7));
-    BC fitted that way stayed far below its data there (docs/algorithms/policy.md)."""
+    policy_distribution: PolicyDistribution = "laplace"
+    """Continuous pi_i: 'laplace' (a ~ Laplace(tanh(mean), b): its fit puts tanh(mean) at the data's weighted median
+    action), 'gaussian' (a ~ N(tanh(mean), std), IQL's policy class: the weighted mean) or 'tanh-gaussian' (a = tanh(u),
+    u ~ N(mean, std), the OMIGA authors' code). All act with tanh(mean). A mean is pulled towards 0 by a share of
+    uniform random actions, and the tanh-Gaussian's by data actions at exactly +-1 (about half of HalfCheetah's), scored
+    at atanh(+-(1 - 1e-7)); a median by neither (docs/algorithms/policy.md)."""
 
 
 @config_class

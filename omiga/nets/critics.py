@@ -124,6 +124,8 @@ def actor_log_prob(discrete: bool, out: jnp.ndarray, actions: jnp.ndarray, avail
     mean, log_std = policies.split_gaussian_head(out)
     if distribution == "gaussian":
         return policies.gaussian_log_prob(mean, log_std, actions, action_mask)
+    if distribution == "laplace":
+        return policies.laplace_log_prob(mean, log_std, actions, action_mask)
     return policies.tanh_gaussian_log_prob(mean, log_std, actions, action_mask)
 
 
@@ -133,12 +135,14 @@ def actor_sample(out: jnp.ndarray, action_mask: jnp.ndarray, key: jax.Array,
     mean, log_std = policies.split_gaussian_head(out)
     if distribution == "gaussian":
         return policies.gaussian_sample(key, mean, log_std, action_mask)
+    if distribution == "laplace":
+        return policies.laplace_sample(key, mean, log_std, action_mask)
     return policies.tanh_gaussian_sample(key, mean, log_std, action_mask)
 
 
 def actor_action(discrete: bool, out: jnp.ndarray, avail: jnp.ndarray | None, action_mask: jnp.ndarray,
                  key: jax.Array, deterministic: bool, distribution: PolicyDistribution = "tanh-gaussian") -> jnp.ndarray:
-    """Greedy / tanh(mean) when ``deterministic`` (both continuous distributions), else a sample."""
+    """Greedy / tanh(mean) when ``deterministic`` (every continuous distribution), else a sample."""
     if discrete:
         return policies.categorical_mode(out, avail) if deterministic else policies.categorical_sample(key, out, avail)
     if deterministic:

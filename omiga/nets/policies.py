@@ -1,12 +1,15 @@
-"""Policy distributions over per-agent actions: two continuous ones and the masked categorical (discrete).
+"""Policy distributions over per-agent actions: three continuous ones and the masked categorical (discrete).
 
-Continuous policies (:data:`omiga.config.PolicyDistribution`), both read from one network head (mean, log_std) and both
+Continuous policies (:data:`omiga.config.PolicyDistribution`), all read from one network head (mean, log_std) and all
 acting with tanh(mean) when deterministic:
 
 * ``tanh-gaussian``: a = tanh(u), u ~ N(mean, std) (SAC's squashed Gaussian; the OMIGA authors' code).
 * ``gaussian``: a ~ N(tanh(mean), std), samples clipped to [-1, 1] (IQL's policy class: the mean is squashed,
   the distribution is not). Its likelihood of a data action at exactly +-1 is finite and smooth in the mean;
   the tanh-Gaussian's needs atanh(+-(1 - 1e-7)) = +-8.3 in float32, which pulls the mean far out (docs/algorithms/policy.md).
+* ``laplace``: a ~ Laplace(tanh(mean), b), b = exp(log_std), samples clipped to [-1, 1]. Its likelihood is an absolute
+  error, so the (weighted) fit puts tanh(mean) at the data's (weighted) median action rather than its mean: a share
+  of outlying actions (uniform random ones) does not move it, nor does clipping at +-1 (docs/algorithms/policy.md).
 
 All work on ``[..., N, *]`` arrays; padded action dimensions (agents with fewer actions than the
 widest) are excluded through ``action_mask [N, A]``.
@@ -23,6 +26,7 @@ LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 MEAN_LIMIT = 9.0
 ACTION_EPS = 1e-7  # data actions are clamped to +-(1 - eps) before atanh, as in the paper's code
 _LOG_2PI = math.log(2.0 * math.pi)  # a Python float: computing it with jnp would start JAX's backend at import
+_LOG_2 = math.log(2.0)
 UNAVAILABLE_LOGIT = -1e9
 
 
@@ -55,6 +59,23 @@ def gaussian_log_prob(mean: jnp.ndarray, log_std: jnp.ndarray, action: jnp.ndarr
     """
     gaussian = -0.5 * (((action - jnp.tanh(mean)) / jnp.exp(log_std)) ** 2 + 2.0 * log_std + _LOG_2PI)
     return jnp.sum(gaussian * action_mask, axis=-1)
+
+
+def laplace_log_prob(mean: jnp.ndarray, log_std: jnp.ndarray, action: jnp.ndarray,
+                     action_mask: jnp.ndarray) -> jnp.ndarray:
+    """log pi(a | o) of a ~ Laplace(tanh(mean), b), b = exp(log_std), summed over valid action dims -> [..., N].
+
+    log pi(a) = -|a - tanh(mean)| / b - log(2 b): the absolute error is minimised, in tanh(mean), at the median
+    of the actions it is fitted to (their weighted median under weights), as in quantile regression.
+    """
+    laplace = -jnp.abs(action - jnp.tanh(mean)) * jnp.exp(-log_std) - log_std - _LOG_2
+    return jnp.sum(laplace * action_mask, axis=-1)
+
+
+def laplace_sample(key: jax.Array, mean: jnp.ndarray, log_std: jnp.ndarray, action_mask: jnp.ndarray) -> jnp.ndarray:
+    """a = clip(tanh(mean) + b * Laplace(0, 1), -1, 1); padded dims are zero."""
+    a = jnp.tanh(mean) + jnp.exp(log_std) * jax.random.laplace(key, mean.shape)
+    return jnp.clip(a, -1.0, 1.0) * action_mask
 
 
 def gaussian_sample(key: jax.Array, mean: jnp.ndarray, log_std: jnp.ndarray, action_mask: jnp.ndarray) -> jnp.ndarray:
