@@ -26,6 +26,7 @@ SMAX_DOC = HERE.parent / "docs" / "smax.md"
 ALGORITHMS_README = HERE.parent / "docs" / "algorithms" / "README.md"
 OMIGA_DOC = HERE.parent / "docs" / "algorithms" / "omiga.md"
 GAME_DOC = HERE.parent / "docs" / "datasets" / "diagnostic-game.md"
+POLICY_DOC = HERE.parent / "docs" / "algorithms" / "policy.md"
 RECORDS = HERE.parent / "results" / "records"   # `omiga bench` writes them
 
 
@@ -54,7 +55,8 @@ def blocks() -> dict[Path, dict[str, str]]:
     for target, block, suites, smax in ((ALGORITHMS_README, "baselines", ("baselines",), False),
                                         (SMAX_DOC, "smax_results", ("baselines",), True),
                                         (SMAX_DOC, "smax_table1", ("table1-smac", "mixed-smac"), True),
-                                        (GAME_DOC, "diagnostic", ("diagnostic",), False)):
+                                        (GAME_DOC, "diagnostic", ("diagnostic",), False),
+                                        (POLICY_DOC, "policy", ("policy",), False)):
         table = suite_table(RECORDS, suites, smax)
         out.setdefault(target, {})[block] = table or (f"No records yet: `omiga bench {' / '.join(suites)} --protocol reduced` "
                                                       "writes them.")

@@ -95,7 +95,7 @@ def test_alpha_auto_suite_compares_auto_with_fixed_alphas_and_the_papers_setting
     suite = named_suites()["alpha-auto"]
     cells = suite.cells("reduced")
     datasets = {f"{t}-{q}" for t in ("ant-2x4", "hopper-3x1", "halfcheetah-6x1") for q in ("medium", "medium-replay")}
-    datasets |= {"hopper-3x1-expert-eps50-lite", "halfcheetah-6x1-expert-eps50-lite", "smax-6h_vs_8z-medium",
+    datasets |= {"hopper-3x1-expert-eps70-lite", "halfcheetah-6x1-expert-eps70-lite", "smax-6h_vs_8z-medium",
                  "smax-6h_vs_8z-poor"}
     alphas = {d: {dict(c.overrides)["alpha"] for c in cells if c.dataset == d} for d in datasets}
     assert {c.dataset for c in cells} == datasets and {c.algo for c in cells} == {"omiga"}
@@ -684,8 +684,10 @@ def test_a_record_trained_with_another_config_is_stale_and_trains_again(tmp_path
     # current on discrete ones, where the distribution plays no part.
     bc = Cell("bc", "hopper-3x1-medium-lite", (), Protocol(steps=100, seeds=(0,), eval_every=0, checkpoint_every=100))
     before = {k: v for k, v in json.loads(json.dumps(bc.trained_config())).items() if k != "policy_distribution"}
-    assert bc.config_differences(before) == ["policy_distribution tanh-gaussian (now gaussian)"]
+    assert bc.config_differences(before) == ["policy_distribution tanh-gaussian (now laplace)"]
     assert bc.config_differences(before, discrete=True) == []
+    # A record made while the Gaussian was the default is stale too, now that the Laplace is.
+    assert bc.config_differences({**before, "policy_distribution": "gaussian"}) == ["policy_distribution gaussian (now laplace)"]
     bc_path = record_path(tmp_path, "stale", "custom", bc.slug, 0)
     bc_path.parent.mkdir(parents=True)
     bc_path.write_text(json.dumps({**record, "algo_config": before, "env": "mamujoco"}))

@@ -379,10 +379,10 @@ def test_precision_verdict_follows_welchs_test() -> None:
              if r["overrides"]["compute_dtype"] == "float32" else r for r in records]
     (apart,) = statistics.precision_comparisons(cells.prepare(older))
     assert not np.isfinite(apart["p"]) and apart["config_apart"] == {
-        "float32": ["policy_distribution tanh-gaussian (now gaussian)"], "bfloat16": []}
+        "float32": ["policy_distribution tanh-gaussian (now laplace)"], "bfloat16": []}
     text = tables.precision_section(cells.prepare(older))
     assert ("- hopper-3x1-medium-lite (omiga): not compared: the sides trained with different configs besides the "
-            "dtype (float32: policy_distribution tanh-gaussian (now gaussian); bfloat16: the config the cell trains now)") in text
+            "dtype (float32: policy_distribution tanh-gaussian (now laplace); bfloat16: the config the cell trains now)") in text
     assert "| -500.0 | - | - | - | 50 / 140 (2.80x) |" in text
     both_older = [{**r, "algo_config": {**r["algo_config"], "policy_distribution": "tanh-gaussian"}} for r in records]
     assert statistics.verdict(statistics.precision_comparisons(cells.prepare(both_older))[0]).startswith("differ beyond seed noise")
@@ -664,13 +664,13 @@ def test_committed_report_is_the_one_the_committed_records_generate(tmp_path: Pa
 
 
 def test_generated_doc_tables_are_the_ones_benchmarks_report_generates() -> None:
-    """The tables of benchmarks/README.md, docs/algorithms/README.md, docs/algorithms/omiga.md, docs/smax.md and
+    """The tables of benchmarks/README.md, docs/algorithms/README.md, docs/algorithms/omiga.md, docs/algorithms/policy.md, docs/smax.md and
     docs/datasets/diagnostic-game.md are generated from the committed speed files and records by benchmarks/report.py,
     never edited by hand."""
     module = load_script(REPO / "benchmarks" / "report.py", "benchmarks_report")
     generated = module.blocks()
-    assert {path.name for path in generated} == {"README.md", "smax.md", "omiga.md", "diagnostic-game.md"}
-    assert len(generated) == 5
+    assert {path.name for path in generated} == {"README.md", "smax.md", "omiga.md", "diagnostic-game.md", "policy.md"}
+    assert len(generated) == 6
     for path, blocks in generated.items():
         assert module.rendered(path, blocks) == path.read_text(), f"{path} is stale: run benchmarks/report.py --write"
 
@@ -686,7 +686,7 @@ def test_cells_trained_with_an_earlier_config_are_marked_and_listed_under_their_
     shown = dict(zip(cells.column_order(mixed), (cell.strip("*") for cell in row.strip("| ").split(" | ")[2:])))
     assert shown["omiga"].endswith(f" {cells.STALE_MARK}") and cells.STALE_MARK not in shown["bc"]
     assert tables.stale_text(mixed).endswith(
-        "\n\n- hopper-3x1-medium-lite, omiga: policy_distribution tanh-gaussian (now gaussian)")
+        "\n\n- hopper-3x1-medium-lite, omiga: policy_distribution tanh-gaussian (now laplace)")
     assert tables.ablation_bars(mixed)[2] == {"bc": [False], "omiga": [True]}  # hatched in the ablation figure
     (versus,) = [line for line in tables.omiga_against_data_and_bc(mixed).splitlines() if line.startswith("| hopper")]
     omiga_cell, bc_cell = versus.strip("| ").split(" | ")[4:6]

@@ -19,34 +19,53 @@ REPO = Path(__file__).resolve().parents[1]
 SCRIPT = load_script(REPO / "scripts" / "behaviour" / "make_headroom.py", "make_headroom")
 REGISTRY = reg.load_registry()
 TASKS = sorted(SCRIPT.OU_NOISE)
-NAMES = [SCRIPT.dataset_name(t, k, s) for t in TASKS for k in SCRIPT.KINDS for s in ("lite", "full")]
+NAMES = [SCRIPT.dataset_name(t, q, s) for t in TASKS for q in SCRIPT.qualities(t) for s in ("lite", "full")]
 
 
 def test_every_task_has_both_kinds_in_both_sizes_from_the_scripts_recipe() -> None:
     for task in TASKS:
         expert = json.loads((reg.CHECKPOINT_ROOT / task / "selection.json").read_text())["expert"]["policy"]
-        for kind in SCRIPT.KINDS:
+        assert {q.split("-")[1].rstrip("0123456789") for q in SCRIPT.qualities(task)} == set(SCRIPT.KINDS)
+        for quality in SCRIPT.qualities(task):
             for size in ("lite", "full"):
-                entry = REGISTRY["datasets"][SCRIPT.dataset_name(task, kind, size)]
-                assert (entry["task"], entry["quality"], entry["size"]) == (task, SCRIPT.quality_of(task, kind), size)
-                assert entry["recipe"] == SCRIPT.recipe_of(task, kind, size, expert)
+                entry = REGISTRY["datasets"][SCRIPT.dataset_name(task, quality, size)]
+                assert (entry["task"], entry["quality"], entry["size"]) == (task, quality, size)
+                assert entry["recipe"] == SCRIPT.recipe_of(task, quality, size, expert)
                 assert entry["transitions"] >= SCRIPT.SIZES[size] and entry["fingerprint"]
     headroom = {n for n, e in REGISTRY["datasets"].items() if e["quality"].startswith(HEADROOM_QUALITIES)}
     assert headroom == set(NAMES)
     assert "ant-2x4-expert-eps70" in headroom and "hopper-3x1-expert-eps50-lite" in headroom
 
 
+def bc_cell(entry: dict) -> dict:
+    (bc,) = [c for c in entry["benchmark"]["cells"] if c["algo"] == "bc"]
+    return bc
+
+
 @pytest.mark.parametrize("name", NAMES)
-def test_the_benchmark_is_the_records_and_bc_is_at_least_20_percent_below_the_best_policy(name: str) -> None:
+def test_the_benchmark_is_the_records_and_the_card_states_whether_bc_is_20_percent_below_the_best_policy(name: str) -> None:
     entry = REGISTRY["datasets"][name]
     lite = name if name.endswith("-lite") else f"{name}-lite"
     assert entry["benchmark"] == SCRIPT.benchmark(lite, REGISTRY["datasets"][lite]["checksum"], REPO / "results" / "records")
-    (bc,) = [c for c in entry["benchmark"]["cells"] if c["algo"] == "bc"]
+    bc = bc_cell(entry)
     assert bc["seeds"] == list(HEADROOM_REDUCED.seeds) and bc["steps"] == HEADROOM_REDUCED.steps
     best = reg.best_behaviour_policy(entry)["mean"]
-    assert bc["mean"] <= cards.HEADROOM_BC_SHARE * best, f"{name}: BC {bc['mean']:.1f} against {best:.1f}"
-    assert entry["returns"]["mean"] < cards.HEADROOM_BC_SHARE * best   # the data hold the headroom too
-    assert f"| {bc['label']} | {bc['steps']:,} | 3 | {bc['mean']:.1f} ± {bc['std']:.1f} |" in (REPO / entry["card"]).read_text()
+    assert entry["returns"]["mean"] < cards.HEADROOM_BC_SHARE * best   # the data hold the headroom
+    card = (REPO / entry["card"]).read_text()
+    assert f"| {bc['label']} | {bc['steps']:,} | 3 | {bc['mean']:.1f} ± {bc['std']:.1f} |" in card
+    met = bc["mean"] <= cards.HEADROOM_BC_SHARE * best
+    assert f"**{'met' if met else 'not met'}**, BC returns {100 * bc['mean'] / best:.0f}% of it" in card
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_every_task_has_a_dataset_of_each_kind_where_bc_stays_20_percent_below_the_best_policy(task: str) -> None:
+    """Issue 55's acceptance, measured: BC (the default policy class, 3 seeds) at most 80% of the best behaviour
+    policy's noise-free return, on at least one dataset of each kind per task."""
+    for kind in SCRIPT.KINDS:
+        shares = {q: bc_cell(REGISTRY["datasets"][f"{task}-{q}-lite"])["mean"]
+                  / reg.best_behaviour_policy(REGISTRY["datasets"][f"{task}-{q}-lite"])["mean"]
+                  for q in SCRIPT.qualities(task, (kind,))}
+        assert min(shares.values()) <= cards.HEADROOM_BC_SHARE, f"{task} {kind}: BC's shares of the expert {shares}"
 
 
 def test_the_card_says_whether_bc_meets_the_acceptance_and_when_nothing_is_measured() -> None:

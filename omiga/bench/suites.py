@@ -261,15 +261,20 @@ PRECISION_DEPTH = Protocol(steps=600_000, seeds=(0, 1, 2), eval_every=50_000, ch
 """``precision-depth``'s reduced protocol: by 600k steps the three evaluations before the last three (350k-450k)
 already sit on the plateau of the 1e6-step ``table1-mujoco`` OMIGA curve on halfcheetah-6x1-medium, so the
 report's test for late drift can find none where ``precision``'s 200k steps cannot."""
-POLICY_OVERRIDES = ({"policy_distribution": "tanh-gaussian"}, {"policy_distribution": "gaussian"})
+POLICY_OVERRIDES = ({"policy_distribution": "tanh-gaussian"}, {"policy_distribution": "gaussian"},
+                    {"policy_distribution": "laplace"})
+MIXER_INPUT_DATASETS = ("hopper-3x1-medium-replay", "halfcheetah-6x1-medium-replay")
+MIXER_INPUT_OVERRIDES = ({"mixer_input": "state"}, {"mixer_input": "zscored-state"}, {"mixer_input": "views"})
+"""OMIGA's mixer input (issues 57 item 2 and 60): the raw global state (the default), the z-scored global state, or
+the agents' views concatenated, as the authors' code fed its mixer."""
 ALPHAS = (0.5, 1.0, 2.0, 10.0, 50.0)
 """The alpha suite's grid: around the paper's two settings, 10 (its default) and 1 (on HalfCheetah-medium)."""
 ALPHA_AUTO_DATASETS = (*_datasets(MUJOCO_TASKS, ("medium", "medium-replay"), lite=False),
-                       "hopper-3x1-expert-eps50-lite", "halfcheetah-6x1-expert-eps50-lite",
+                       "hopper-3x1-expert-eps70-lite", "halfcheetah-6x1-expert-eps70-lite",
                        "smax-6h_vs_8z-medium", "smax-6h_vs_8z-poor")
 """The ``alpha-auto`` suite's datasets: the six full medium and medium-replay MaMuJoCo datasets, the two headroom
-datasets (an expert's actions, each replaced by a uniform one with probability 0.5: far more room above the data
-than the medium ones) and two SMAX datasets."""
+datasets (an expert's actions, each replaced by a uniform one with probability 0.7, where BC stays far below the
+expert: far more room above the data than the medium ones) and two SMAX datasets."""
 ALPHA_AUTO_OVERRIDES = ({"alpha": "auto"}, {"alpha": 1.0}, {"alpha": 3.0}, {"alpha": 10.0})
 """alpha 'auto' against fixed alphas. The paper's settings are among them (10; 1 on HalfCheetah-medium) except on
 smax-6h_vs_8z-poor, whose paper alpha 2 is a cell of its own (:data:`ALPHA_AUTO_PAPER_ONLY`)."""
@@ -349,6 +354,11 @@ def named_suites() -> dict[str, Suite]:
             "reduced": _alpha_auto_groups(ALPHA_AUTO_REDUCED)},
             "200k steps instead of 1e6, 3 seeds instead of 5, evaluated every 20k: 41 cells, about 40 core-hours at "
             "the bfloat16 rate precision measured on an AMX core, so the fixed alphas train on the full datasets too"),
+        Suite("mixer-input", "OMIGA's mixer input (mixer_input: state, zscored-state, views) on the full Hopper and "
+                             "HalfCheetah medium-replay datasets", {
+            "full": (Group(("omiga",), MIXER_INPUT_DATASETS, FULL, overrides=MIXER_INPUT_OVERRIDES),),
+            "reduced": (Group(("omiga",), MIXER_INPUT_DATASETS, PRECISION_REDUCED, overrides=MIXER_INPUT_OVERRIDES),)},
+            "200k steps instead of 1e6, 3 seeds instead of 5, evaluated every 20k"),
         Suite("precision", "float32 vs bfloat16 matmuls (float32 accumulation): OMIGA on 3 tasks x 2 qualities", {
             "full": (Group(("omiga",), _datasets(MUJOCO_TASKS, ("medium", "medium-replay"), lite=False), FULL,
                            overrides=DTYPE_OVERRIDES),),
@@ -364,7 +374,8 @@ def named_suites() -> dict[str, Suite]:
             "the one dataset where precision's 200k steps do not settle OMIGA; 600k steps instead of 1e6, 3 seeds "
             "instead of 5, evaluated every 50k (about 6 core-hours for float32 and 4 for bfloat16 on an "
             "AVX512-BF16 EPYC core, 27-33 and 40-57 it/s with the other core training the other cell)"),
-        Suite("policy", "tanh-Gaussian vs Gaussian policies (policy_distribution): BC and OMIGA on the medium datasets", {
+        Suite("policy", "Laplace vs Gaussian vs tanh-Gaussian policies (policy_distribution): BC and OMIGA on the medium "
+                        "datasets", {
             "full": (Group(("bc", "omiga"), _datasets(MUJOCO_TASKS, ("medium",), lite=False), FULL,
                            overrides=POLICY_OVERRIDES),),
             "reduced": (Group(("bc", "omiga"), _datasets(MUJOCO_TASKS, ("medium",), lite=True),

@@ -7,7 +7,8 @@ Both kinds play the task's expert policy (the one its ``omiga/registry/checkpoin
 without its own noise, each agent taking the Gaussian policy's mean action:
 
 * ``<task>-expert-eps<P>[-lite]`` (D4RL's noisy style, a per-step mixture): each agent's action is replaced with
-  probability P% (the task's :data:`RANDOM_ACTION_PROB`) by a uniform random one (recipe field ``random_action_prob``);
+  probability P% (each of the task's :data:`RANDOM_ACTION_PROB`) by a uniform random one (recipe field
+  ``random_action_prob``);
 * ``<task>-expert-ou[-lite]`` (noise correlated in time): Ornstein-Uhlenbeck noise of the task's level in
   :data:`OU_NOISE` is added to every action entry, then clipped (recipe field ``noise``).
 
@@ -47,11 +48,14 @@ REPO = Path(__file__).resolve().parents[2]
 KINDS = ("eps", "ou")
 SEEDS = {"eps": 51, "ou": 61}
 """Each kind's rollout seed at full size; the lite size's is 100 above it (make_registry.py's rule)."""
-RANDOM_ACTION_PROB = {"hopper-3x1": 0.5, "halfcheetah-6x1": 0.5, "ant-2x4": 0.7}
-"""Each task's probability of a uniform random action: D4RL's 0.5, where BC then stays far below the expert. BC learns
-the data's mean action, (1 - p) times the expert's, and Ant's expert, acting well inside the action box, still walks
-with half its actions: at 0.5 (data 98) BC returned 2538 after 50k steps, 89% of the expert's 2852; at 0.7 (data -14)
-1225 and at 0.8 (data -32) 1110 after 20k steps (3 seeds, 16 episodes)."""
+RANDOM_ACTION_PROB = {"hopper-3x1": (0.5, 0.7), "halfcheetah-6x1": (0.5, 0.7), "ant-2x4": (0.7,)}
+"""Each task's probabilities of a uniform random action: D4RL's 0.5, and 0.7 where BC is not far enough below the
+expert at 0.5. A Gaussian BC learns the data's mean action, (1 - p) times the expert's, and Ant's expert, acting well
+inside the action box, still walks with half its actions: at 0.5 (data 98) BC returned 2538 after 50k steps, 89% of
+the expert's 2852; at 0.7 (data -14) 1225 and at 0.8 (data -32) 1110 after 20k steps (3 seeds, 16 episodes). A
+Laplace BC (the default since) learns the data's median action, which is the expert's wherever more than half the
+actions are: on hopper-3x1-expert-eps50-lite and halfcheetah-6x1-expert-eps50-lite it returned 95% and 81% of the
+expert (their cards), so Hopper and HalfCheetah have 0.7 too."""
 OU_NOISE = {"hopper-3x1": {"theta": 0.05, "sigma": 0.15}, "halfcheetah-6x1": {"theta": 0.05, "sigma": 0.3},
             "ant-2x4": {"theta": 0.05, "sigma": 0.1}}
 """Each task's OU level. theta 0.05 (a correlation of 0.95 from one step to the next, about 20 steps of memory): at
@@ -65,28 +69,38 @@ least 20% below it in those probes: Hopper data 1483, BC 1616 against 3373 (sigm
 SUITE, PROTOCOL = "headroom", "reduced"
 
 
-def quality_of(task: str, kind: str) -> str:
-    return f"expert-eps{round(100 * RANDOM_ACTION_PROB[task])}" if kind == "eps" else "expert-ou"
+def qualities(task: str, kinds: tuple[str, ...] = KINDS) -> tuple[str, ...]:
+    """The task's headroom qualities of ``kinds``: ``expert-eps<P>`` per random-action probability, ``expert-ou``."""
+    return (*(f"expert-eps{round(100 * p)}" for p in RANDOM_ACTION_PROB[task] if "eps" in kinds),
+            *(("expert-ou",) if "ou" in kinds else ()))
 
 
-def dataset_name(task: str, kind: str, size: str) -> str:
-    return f"{task}-{quality_of(task, kind)}" + ("-lite" if size == "lite" else "")
+def random_action_prob(quality: str) -> float | None:
+    """P / 100 of an ``expert-eps<P>`` quality (None for ``expert-ou``)."""
+    return int(quality.removeprefix("expert-eps")) / 100 if quality.startswith("expert-eps") else None
 
 
-def recipe_of(task: str, kind: str, size: str, expert_policy: str) -> dict[str, Any]:
+def dataset_name(task: str, quality: str, size: str) -> str:
+    return f"{task}-{quality}" + ("-lite" if size == "lite" else "")
+
+
+def recipe_of(task: str, quality: str, size: str, expert_policy: str) -> dict[str, Any]:
+    prob = random_action_prob(quality)
     recipe: dict[str, Any] = {"kind": "rollout", "policy": expert_policy, "transitions": SIZES[size],
-                              "seed": SEEDS[kind] + (100 if size == "lite" else 0), "episode_order": "round-robin"}
-    if kind == "eps":
-        recipe["random_action_prob"] = RANDOM_ACTION_PROB[task]
+                              "seed": SEEDS["ou" if prob is None else "eps"] + (100 if size == "lite" else 0),
+                              "episode_order": "round-robin"}
+    if prob is not None:
+        recipe["random_action_prob"] = prob
     else:
         recipe["noise"] = {"kind": "ou", **OU_NOISE[task]}
     return recipe
 
 
-def source_of(task: str, kind: str, trainer: str) -> str:
-    if kind == "eps":
+def source_of(task: str, quality: str, trainer: str) -> str:
+    prob = random_action_prob(quality)
+    if prob is not None:
         return (f"{trainer} expert policy of {task}, noise-free, each agent's action replaced with probability "
-                f"{RANDOM_ACTION_PROB[task]} by a uniform random action")
+                f"{prob} by a uniform random action")
     noise = OU_NOISE[task]
     return (f"{trainer} expert policy of {task}, noise-free, plus Ornstein-Uhlenbeck noise (theta {noise['theta']}, "
             f"sigma {noise['sigma']}) on every action entry, clipped")
@@ -153,12 +167,12 @@ def main(argv: list[str] | None = None) -> int:
     returns: dict[str, np.ndarray] = {}
     for task in args.tasks:
         selection = json.loads((reg.CHECKPOINT_ROOT / task / "selection.json").read_text())
-        for kind in args.kinds:
+        for quality in qualities(task, tuple(args.kinds)):
             for size in args.sizes:
-                name = dataset_name(task, kind, size)
-                entry = {"task": task, "quality": quality_of(task, kind), "size": size, "checksum": None,
-                         "recipe": recipe_of(task, kind, size, selection["expert"]["policy"]),
-                         "source": source_of(task, kind, selection["trainer"]),
+                name = dataset_name(task, quality, size)
+                entry = {"task": task, "quality": quality, "size": size, "checksum": None,
+                         "recipe": recipe_of(task, quality, size, selection["expert"]["policy"]),
+                         "source": source_of(task, quality, selection["trainer"]),
                          "behaviour": behaviour_of("expert", selection), "target_return": None,
                          "card": f"docs/datasets/{name}.md"}
                 previous = read_registry()["datasets"].get(name)
@@ -169,7 +183,7 @@ def main(argv: list[str] | None = None) -> int:
     registry = read_registry()
     changed = {}
     for name, entry in registry["datasets"].items():
-        if entry["task"] not in args.tasks or entry["quality"] not in {quality_of(entry["task"], k) for k in KINDS}:
+        if entry["task"] not in args.tasks or entry["quality"] not in qualities(entry["task"]):
             continue
         lite = name if entry["size"] == "lite" else f"{name}-lite"
         lite_checksum = registry["datasets"].get(lite, {}).get("checksum")
