@@ -4,6 +4,7 @@
     python benchmarks/authors_comparison.py omiga --dataset hopper-3x1-expert-eps50-lite --variant default --seeds 0,1,2
     python benchmarks/authors_comparison.py omiga --dataset ... --variant tanh-views -- --policy-distribution tanh-gaussian ...
     python benchmarks/authors_comparison.py table            # every record under --records, Welch's test against the authors
+    python benchmarks/authors_comparison.py curves           # the learning curves of those records, one PNG
     python benchmarks/authors_comparison.py scaled-policy    # the Hopper expert's noise-free action x 1, 0.9, 0.75, 0.5
 
 ``PATH`` is the user's checkout of https://github.com/ZhengYinan-AIR/OMIGA (nothing of it is in this repository): its
@@ -236,6 +237,42 @@ def table(records_dir: Path) -> str:
     return "\n".join(lines)
 
 
+CURVE_VARIANTS = ("authors", "default", "laplace", "gaussian", "tanh-gaussian")
+"""The learning curves drawn per dataset: the authors' code and omiga with each policy class (``laplace`` is omiga's
+default; records of other variants stay in the table)."""
+
+
+def curves(records_dir: Path, out: Path) -> Path:
+    """One panel per dataset: mean return over seeds (± std, shaded) against gradient steps, per :data:`CURVE_VARIANTS`."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    records = [json.loads(p.read_text()) for p in sorted(records_dir.glob("*.json"))]
+    datasets = sorted({r["dataset"] for r in records})
+    fig, axes = plt.subplots(1, len(datasets), figsize=(3.6 * len(datasets), 3.2), squeeze=False)
+    for ax, dataset in zip(axes[0], datasets):
+        for r in sorted((r for r in records if r["dataset"] == dataset and r["variant"] in CURVE_VARIANTS),
+                        key=lambda r: CURVE_VARIANTS.index(r["variant"])):
+            steps = np.asarray([0] + [e["step"] for e in r["evaluations"]], float)
+            returns = [np.asarray(e["return_mean"], float) for e in r["evaluations"]]
+            mean = np.asarray([np.nan] + [x.mean() for x in returns])
+            std = np.asarray([np.nan] + [x.std(ddof=1) if len(x) > 1 else 0.0 for x in returns])
+            ax.plot(steps[1:], mean[1:], marker="o", label=f"{r['variant']} ({len(r['seeds'])})")
+            ax.fill_between(steps[1:], (mean - std)[1:], (mean + std)[1:], alpha=0.2)
+        ax.set_title(dataset, fontsize=8)
+        ax.set_xlabel("gradient steps")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=6)
+    axes[0][0].set_ylabel("return (mean ± std over seeds)")
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=90)
+    plt.close(fig)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="command", required=True)
@@ -255,6 +292,9 @@ def main() -> None:
     sub.choices["omiga"].add_argument("flags", nargs=argparse.REMAINDER, help="after --: extra omiga train flags")
     t = sub.add_parser("table")
     t.add_argument("--records", type=Path, default=RECORDS)
+    c = sub.add_parser("curves", help="the learning curves of the authors' code and omiga's policy classes, one PNG")
+    c.add_argument("--records", type=Path, default=RECORDS)
+    c.add_argument("--out", type=Path, default=RECORDS / "curves.png")
     d = sub.add_parser("scaled-policy", help="returns of a behaviour policy's noise-free action times each scale")
     d.add_argument("--task", default="hopper-3x1")
     d.add_argument("--policy", default="hopper-3x1/expert.policy.msgpack", help="under omiga/registry/checkpoints")
@@ -264,6 +304,9 @@ def main() -> None:
     args = ap.parse_args()
     if args.command == "table":
         print(table(args.records))
+        return
+    if args.command == "curves":
+        print(f"wrote {curves(args.records, args.out)}")
         return
     if args.command == "scaled-policy":
         rows = scaled_policy_returns(args.task, args.policy, args.scales, args.episodes)

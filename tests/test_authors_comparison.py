@@ -54,3 +54,25 @@ def test_table_tests_each_variant_against_the_authors(tmp_path):
     assert "1100 ± 100" in lines["authors"] and "p =" not in lines["authors"]
     assert "450 ± 50 (p = 0.00)" in lines["default"]
     assert "(p = 1.00)" in lines["same"]
+
+
+def test_curves_draw_one_panel_per_dataset_with_the_authors_and_each_policy_class(tmp_path):
+    def record(dataset, variant, implementation):
+        return {"dataset": dataset, "variant": variant, "implementation": implementation, "seeds": [0, 1],
+                "evaluations": [{"step": 5000, "return_mean": [1.0, 2.0]}, {"step": 10_000, "return_mean": [3.0, 5.0]}]}
+
+    for i, (dataset, variant, implementation) in enumerate([("d1", "authors", "authors"), ("d1", "laplace", "omiga"),
+                                                            ("d2", "gaussian", "omiga"), ("d2", "other", "omiga")]):
+        (tmp_path / f"{i}.json").write_text(json.dumps(record(dataset, variant, implementation)))
+    import matplotlib.pyplot as plt
+
+    drawn = []
+    original = plt.Axes.plot
+    plt.Axes.plot = lambda self, *a, **k: drawn.append((self, k["label"])) or original(self, *a, **k)
+    try:
+        out = _script().curves(tmp_path, tmp_path / "out" / "curves.png")
+    finally:
+        plt.Axes.plot = original
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert [(ax.get_title(), label) for ax, label in drawn] == [("d1", "authors (2)"), ("d1", "laplace (2)"),
+                                                                 ("d2", "gaussian (2)")]
