@@ -8,8 +8,9 @@ Each agent's policy pi_i(a_i | o_i) maximises the likelihood of the data's actio
 
     L_pi = -E_D[ mean_i log pi_i(a_i | o_i) ]
 
-Continuous: pi_i is by default a Gaussian around a squashed mean, log pi(a) = sum_d log N(a_d; tanh(mu_d), sigma_d)
-over the agent's real action dimensions (IQL's policy class); ``policy_distribution='tanh-gaussian'`` fits a = tanh(u),
+Continuous: pi_i is by default a Laplace around a squashed mean, log pi(a) = sum_d [-|a_d - tanh(mu_d)| / b_d - log(2 b_d)]
+over the agent's real action dimensions, so tanh(mu) fits the data's median action; ``policy_distribution='gaussian'``
+fits log N(a_d; tanh(mu_d), sigma_d) (IQL's policy class, the mean) and ``'tanh-gaussian'`` a = tanh(u),
 log pi(a) = log N(atanh(a); mu, sigma) - sum_d log(1 - a_d^2), instead (docs/algorithms/policy.md). Discrete: a categorical over
 the available actions (masked cross-entropy). Evaluation acts with tanh(mean) / the most likely available
 action. No value functions, no targets.

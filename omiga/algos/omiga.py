@@ -15,8 +15,10 @@ Each gradient step minimises three in-sample losses (the paper's Algorithm 1):
 3. policies (advantage-weighted regression, eq. :func:`policy_weights`, :func:`weighted_log_likelihood`)
        L_pi = -E_D[ exp(w_i (Q_i - V_i) / alpha) log pi_i(a_i | o_i) ]   with the weights held fixed.
 
-Continuous pi_i is by default IQL's Gaussian, a ~ N(tanh(mean), std) (``policy_distribution``; the authors' code
-fitted a tanh-Gaussian, which fails on data with many actions at exactly +-1: docs/algorithms/policy.md).
+Continuous pi_i is by default a Laplace, a ~ Laplace(tanh(mean), b), whose weighted fit puts tanh(mean) at the
+data's weighted median action (``policy_distribution``; the authors' code fitted a tanh-Gaussian, which fails on data
+with many actions at exactly +-1, and IQL's Gaussian fits the weighted mean, which a share of random actions pulls
+away: docs/algorithms/policy.md).
 The mixer reads the raw global state (``mixer_input``; the authors' code fed it the agents' views concatenated,
 through one hidden layer shared by w and b: ``mixer_input="views"``, ``mixer_shared_hidden``). What each of the
 authors' choices changes on data with headroom: docs/algorithms/omiga.md.
