@@ -255,12 +255,12 @@ def curves(records_dir: Path, out: Path) -> Path:
     for ax, dataset in zip(axes[0], datasets):
         for r in sorted((r for r in records if r["dataset"] == dataset and r["variant"] in CURVE_VARIANTS),
                         key=lambda r: CURVE_VARIANTS.index(r["variant"])):
-            steps = np.asarray([0] + [e["step"] for e in r["evaluations"]], float)
+            steps = [e["step"] for e in r["evaluations"]]
             returns = [np.asarray(e["return_mean"], float) for e in r["evaluations"]]
-            mean = np.asarray([np.nan] + [x.mean() for x in returns])
-            std = np.asarray([np.nan] + [x.std(ddof=1) if len(x) > 1 else 0.0 for x in returns])
-            ax.plot(steps[1:], mean[1:], marker="o", label=f"{r['variant']} ({len(r['seeds'])})")
-            ax.fill_between(steps[1:], (mean - std)[1:], (mean + std)[1:], alpha=0.2)
+            mean = np.asarray([x.mean() for x in returns])
+            std = np.asarray([x.std(ddof=1) if len(x) > 1 else 0.0 for x in returns])
+            ax.plot(steps, mean, marker="o", label=f"{r['variant']} ({len(r['seeds'])})")
+            ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
         ax.set_title(dataset, fontsize=8)
         ax.set_xlabel("gradient steps")
         ax.grid(alpha=0.3)

@@ -23,7 +23,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -221,20 +221,19 @@ def _datasets(tasks: Iterable[str], qualities: Iterable[str], lite: bool) -> tup
     return tuple(f"{t}-{q}{'-lite' if lite else ''}" for t in tasks for q in qualities)
 
 
-def _registry_datasets(prefix: str, qualities: Iterable[str], lite: bool) -> tuple[str, ...]:
-    """The registry's datasets of tasks starting with ``prefix`` and one of ``qualities`` (full or lite)."""
+def _registry_datasets(prefix: str, quality: Callable[[str], bool], lite: bool) -> tuple[str, ...]:
+    """The registry's datasets of tasks starting with ``prefix`` whose quality ``quality`` accepts (full or lite)."""
     from omiga.datasets.registry import load_registry
 
     entries = load_registry()["datasets"]
-    qualities = tuple(qualities)
-    return tuple(name for name, e in entries.items() if e["task"].startswith(prefix) and e["quality"] in qualities
+    return tuple(name for name, e in entries.items() if e["task"].startswith(prefix) and quality(e["quality"])
                  and (e["size"] == "lite") == lite)
 
 
 def _smax_suite(name: str, description: str, qualities: tuple[str, ...], algos: tuple[str, ...]) -> Suite:
     """A SMAX suite on the registry's full datasets (1000 episodes, the paper's size) in both protocols: a
     training step costs the same on a lite dataset, and the full one is the data the paper's numbers are of."""
-    full_sets = _registry_datasets("smax-", qualities, False)
+    full_sets = _registry_datasets("smax-", lambda quality: quality in qualities, False)
     algos = _registered(algos)
     return Suite(name, description, {
         "full": (Group(algos, full_sets, FULL),),
@@ -310,11 +309,8 @@ below the best behaviour policy's noise-free return; the cards show it)."""
 
 
 def _headroom_datasets(lite: bool) -> tuple[str, ...]:
-    """The registry's MaMuJoCo datasets with headroom (:data:`HEADROOM_QUALITIES`), full or lite."""
-    from omiga.datasets.registry import load_registry
-
-    return tuple(name for name, e in load_registry()["datasets"].items() if e["task"] in MUJOCO_TASKS
-                 and e["quality"].startswith(HEADROOM_QUALITIES) and (e["size"] == "lite") == lite)
+    """The registry's datasets with headroom (:data:`HEADROOM_QUALITIES`, MaMuJoCo's only), full or lite."""
+    return _registry_datasets("", lambda quality: quality.startswith(HEADROOM_QUALITIES), lite)
 
 
 def named_suites() -> dict[str, Suite]:

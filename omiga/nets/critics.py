@@ -116,28 +116,27 @@ class DeterministicActor(nn.Module):
         return jnp.tanh(AgentMLP(self.hidden, self.action_dim, self.num_agents, self.shared, self.compute_dtype)(obs))
 
 
+_LOG_PROB = {"gaussian": policies.gaussian_log_prob, "laplace": policies.laplace_log_prob,
+             "tanh-gaussian": policies.tanh_gaussian_log_prob}
+_SAMPLE = {"gaussian": policies.gaussian_sample, "laplace": policies.laplace_sample,
+           "tanh-gaussian": policies.tanh_gaussian_sample}
+"""Each continuous :data:`omiga.config.PolicyDistribution`'s log-density and sampler (:mod:`omiga.nets.policies`)."""
+
+
 def actor_log_prob(discrete: bool, out: jnp.ndarray, actions: jnp.ndarray, avail: jnp.ndarray | None,
                    action_mask: jnp.ndarray, distribution: PolicyDistribution = "tanh-gaussian") -> jnp.ndarray:
     """log pi_i(a_i | o_i) [..., N] from the actor's output (continuous: under ``distribution``)."""
     if discrete:
         return policies.categorical_log_prob(out, avail, actions)
     mean, log_std = policies.split_gaussian_head(out)
-    if distribution == "gaussian":
-        return policies.gaussian_log_prob(mean, log_std, actions, action_mask)
-    if distribution == "laplace":
-        return policies.laplace_log_prob(mean, log_std, actions, action_mask)
-    return policies.tanh_gaussian_log_prob(mean, log_std, actions, action_mask)
+    return _LOG_PROB[distribution](mean, log_std, actions, action_mask)
 
 
 def actor_sample(out: jnp.ndarray, action_mask: jnp.ndarray, key: jax.Array,
                  distribution: PolicyDistribution = "tanh-gaussian") -> jnp.ndarray:
     """A continuous action sampled from the actor's output under ``distribution``."""
     mean, log_std = policies.split_gaussian_head(out)
-    if distribution == "gaussian":
-        return policies.gaussian_sample(key, mean, log_std, action_mask)
-    if distribution == "laplace":
-        return policies.laplace_sample(key, mean, log_std, action_mask)
-    return policies.tanh_gaussian_sample(key, mean, log_std, action_mask)
+    return _SAMPLE[distribution](key, mean, log_std, action_mask)
 
 
 def actor_action(discrete: bool, out: jnp.ndarray, avail: jnp.ndarray | None, action_mask: jnp.ndarray,

@@ -72,16 +72,19 @@ def laplace_log_prob(mean: jnp.ndarray, log_std: jnp.ndarray, action: jnp.ndarra
     return jnp.sum(laplace * action_mask, axis=-1)
 
 
+def _clipped_sample(noise: jnp.ndarray, mean: jnp.ndarray, log_std: jnp.ndarray, action_mask: jnp.ndarray) -> jnp.ndarray:
+    """a = clip(tanh(mean) + exp(log_std) * noise, -1, 1); padded dims are zero."""
+    return jnp.clip(jnp.tanh(mean) + jnp.exp(log_std) * noise, -1.0, 1.0) * action_mask
+
+
 def laplace_sample(key: jax.Array, mean: jnp.ndarray, log_std: jnp.ndarray, action_mask: jnp.ndarray) -> jnp.ndarray:
     """a = clip(tanh(mean) + b * Laplace(0, 1), -1, 1); padded dims are zero."""
-    a = jnp.tanh(mean) + jnp.exp(log_std) * jax.random.laplace(key, mean.shape)
-    return jnp.clip(a, -1.0, 1.0) * action_mask
+    return _clipped_sample(jax.random.laplace(key, mean.shape), mean, log_std, action_mask)
 
 
 def gaussian_sample(key: jax.Array, mean: jnp.ndarray, log_std: jnp.ndarray, action_mask: jnp.ndarray) -> jnp.ndarray:
     """a = clip(tanh(mean) + std * eps, -1, 1); padded dims are zero."""
-    a = jnp.tanh(mean) + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
-    return jnp.clip(a, -1.0, 1.0) * action_mask
+    return _clipped_sample(jax.random.normal(key, mean.shape), mean, log_std, action_mask)
 
 
 def tanh_gaussian_sample(key: jax.Array, mean: jnp.ndarray, log_std: jnp.ndarray, action_mask: jnp.ndarray) -> jnp.ndarray:
